@@ -1,0 +1,60 @@
+"""``sanm-companion`` command line: one subcommand per module, imported only when used.
+
+    sanm-companion sim     fly a scenario in one process (no MAVLink)       app/sim_cmd.py
+    sanm-companion fly     the offboard control daemon                       app/fly.py
+    sanm-companion sitl    sim-bridge + the daemon over loopback             app/sitl.py
+    sanm-companion log     summary | plot | export of a tlog                 logs/cli.py
+    sanm-companion eval    the evaluation suite                              eval/cli.py
+
+Each module provides ``add_arguments(parser)`` and ``run(args) -> int`` (the exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main", "build_parser"]
+
+COMMANDS = {
+    "sim": ("sanm_companion.app.sim_cmd", "fly a scenario in one process and print the tracking summary"),
+    "fly": ("sanm_companion.app.fly", "offboard control daemon: connect, arm, OFFBOARD, fly a mission"),
+    "sitl": ("sanm_companion.app.sitl", "run sim-bridge and the daemon over loopback (the default demo)"),
+    "log": ("sanm_companion.logs.cli", "inspect a tlog: summary, plot, export"),
+    "eval": ("sanm_companion.eval.cli", "evaluate controllers across the scenario suite"),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only the module of ``command`` (if given) is imported."""
+    from sanm_companion import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="sanm-companion", description=__doc__.splitlines()[0],
+        epilog="commands:\n" + "\n".join(f"  {n:<6} {h}" for n, (_, h) in COMMANDS.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"sanm-companion {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == command:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in COMMANDS else None).parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

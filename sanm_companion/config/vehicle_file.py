@@ -1,0 +1,94 @@
+"""Loading vehicle files (``configs/vehicles/*.toml``) into :class:`VehicleParams`.
+
+File format (all keys carry their unit)::
+
+    name = "iris"
+    mass_kg = 1.5
+    inertia_diag_kg_m2 = [0.029125, 0.029125, 0.055225]
+    c_T_N_per_radps2 = 5.84e-6
+    c_M_Nm_per_radps2 = 3.504e-7
+    omega_max_rad_s = 1100.0
+    motor_tau_up_s = 0.0125          # optional
+    motor_tau_down_s = 0.025         # optional
+    drag_area_m2 = [0.01, 0.01, 0.02]  # optional, Cd*A per FRD axis
+
+    [[rotor]]                        # one per rotor, in actuator order
+    position_frd_m = [0.13, 0.22, 0.0]
+    spin = "ccw"
+
+    [ground_contact]                 # optional (simulator)
+    positions_frd_m = [[0.1, 0.1, 0.1], ...]
+    spring_N_per_m = 2000.0
+    damping_N_s_per_m = 55.0
+    friction = 0.5
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sanm_companion.config.paths import resolve_config
+from sanm_companion.config.validate import ConfigError, Table
+from sanm_companion.core.params import GroundContact, Rotor, VehicleParams
+
+__all__ = ["load_vehicle", "vehicle_from_table"]
+
+
+def load_vehicle(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> VehicleParams:
+    """Load a vehicle file by path or built-in name (``"iris"``, ``"lee2010"``)."""
+    path = resolve_config(name_or_path, "vehicles", relative_to)
+    return vehicle_from_table(Table.load(path), default_name=Path(path).stem)
+
+
+def vehicle_from_table(t: Table, default_name: str = "vehicle") -> VehicleParams:
+    """Build and validate :class:`VehicleParams` from a parsed table; refuses unknown keys."""
+    name = t.str("name", default_name)
+    mass = t.float("mass_kg", lo=0.0, lo_open=True, hi=1000.0)
+    J = t.vector("inertia_diag_kg_m2", 3, lo=0.0, lo_open=True, hi=1000.0)
+    c_T = t.float("c_T_N_per_radps2", lo=0.0, lo_open=True)
+    c_M = t.float("c_M_Nm_per_radps2", lo=0.0, lo_open=True)
+    omega_max = t.float("omega_max_rad_s", lo=0.0, lo_open=True, hi=1e5)
+    tau_up = t.float("motor_tau_up_s", 0.0125, lo=0.0, hi=1.0)
+    tau_down = t.float("motor_tau_down_s", 0.025, lo=0.0, hi=1.0)
+    drag = t.vector("drag_area_m2", 3, [0.0, 0.0, 0.0], lo=0.0, hi=100.0)
+    rotors = []
+    for r in t.sections("rotor"):
+        pos = r.vector("position_frd_m", 3, lo=-10.0, hi=10.0)
+        spin = r.str("spin", choices=("ccw", "cw"))
+        r.done()
+        rotors.append(Rotor(tuple(float(x) for x in pos), spin))
+    if len(rotors) < 4:
+        raise t.error("rotor", f"need at least 4 rotors, got {len(rotors)}")
+    ground = None
+    if t.has("ground_contact"):
+        g = t.section("ground_contact")
+        pts = g.matrix("positions_frd_m", (None, 3))
+        if len(pts) < 3:
+            raise g.error("positions_frd_m", "need at least 3 contact points")
+        ground = GroundContact(
+            positions_frd_m=tuple(tuple(float(x) for x in p) for p in pts),
+            spring_N_per_m=g.float("spring_N_per_m", lo=0.0, lo_open=True),
+            damping_N_s_per_m=g.float("damping_N_s_per_m", lo=0.0),
+            friction=g.float("friction", 0.5, lo=0.0, hi=2.0),
+        )
+        g.done()
+    t.done()
+    params = VehicleParams(
+        name=name,
+        mass_kg=mass,
+        inertia_diag_kg_m2=tuple(float(x) for x in J),
+        rotors=tuple(rotors),
+        c_T_N_per_radps2=c_T,
+        c_M_Nm_per_radps2=c_M,
+        omega_max_rad_s=omega_max,
+        motor_tau_up_s=tau_up,
+        motor_tau_down_s=tau_down,
+        drag_area_m2=tuple(float(x) for x in drag),
+        ground=ground,
+    )
+    hover_frac = mass * 9.80665 / (len(rotors) * params.thrust_max_per_rotor_N)
+    if hover_frac >= 0.9:
+        raise ConfigError(t.file, "omega_max_rad_s",
+                          f"vehicle cannot hover with margin: hover needs {hover_frac:.0%} of full thrust")
+    return params

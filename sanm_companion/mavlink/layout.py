@@ -1,0 +1,134 @@
+"""Layout of the companion's own telemetry: DEBUG_FLOAT_ARRAY slots and NAMED_VALUE_FLOAT names.
+
+One table, read by the writers (the fly daemon, the in-process sim's tlog) and by the
+log tools. Pure Python: no pymavlink here. Documented in docs/mavlink.md.
+
+DEBUG_FLOAT_ARRAY (msg 350) carries 58 floats. Two arrays are defined:
+
+* ``array_id = 1``, name ``"SANM"``: one per controller step, at the control rate.
+* ``array_id = 2``, name ``"TRUTH"``: the simulator's truth (true mass, inertia,
+  disturbance force and moment acting now); written only where truth exists
+  (``sanm-companion sim --log``, and sim-bridge's GCS link).
+
+``time_usec`` of both is the vehicle timestamp of the state the step used, in us.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "SANM_ARRAY_ID", "SANM_ARRAY_NAME", "TRUTH_ARRAY_ID", "TRUTH_ARRAY_NAME",
+    "SANM_FIELDS", "TRUTH_FIELDS", "CONTROLLER_CODES", "PHASE_CODES", "NAMED_VALUES",
+    "pack", "unpack", "DEBUG_ARRAY_LEN",
+]
+
+DEBUG_ARRAY_LEN = 58
+
+SANM_ARRAY_ID = 1
+SANM_ARRAY_NAME = "SANM"
+TRUTH_ARRAY_ID = 2
+TRUTH_ARRAY_NAME = "TRUTH"
+
+# (name, length, unit). Offsets follow from the order. Names carry frame and unit.
+SANM_FIELDS: tuple[tuple[str, int, str], ...] = (
+    ("t_s", 1, "s"),                      # vehicle time of the state used
+    ("x_d_ned_m", 3, "m"),                # reference position
+    ("v_d_ned_m_s", 3, "m/s"),            # reference velocity
+    ("e_x_m", 3, "m"),
+    ("e_v_m_s", 3, "m/s"),
+    ("e_R", 3, "1"),
+    ("e_Omega_rad_s", 3, "rad/s"),
+    ("m_bar_kg", 3, "kg"),                # per NED axis
+    ("J_bar_kg_m2", 3, "kg m^2"),         # per FRD axis
+    ("phi_x_bar_m_s2", 3, "m/s^2"),       # NED
+    ("phi_R_bar_rad_s2", 3, "rad/s^2"),   # FRD
+    ("F_d_ned_N", 3, "N"),
+    ("M_d_frd_Nm", 3, "N m"),
+    ("f_d_N", 1, "N"),
+    ("f_achieved_N", 1, "N"),
+    ("M_achieved_frd_Nm", 3, "N m"),
+    ("motor_cmd", 4, "1"),                # normalized [0, 1], actuator order
+    ("saturated", 1, "1"),                # 1.0 if any rotor was clipped
+    ("controller", 1, "code"),            # CONTROLLER_CODES
+    ("phase", 1, "code"),                 # PHASE_CODES
+    ("dt_s", 1, "s"),                     # measured step used by the laws
+    ("psi_R", 1, "1"),                    # attitude configuration error
+)
+
+TRUTH_FIELDS: tuple[tuple[str, int, str], ...] = (
+    ("t_s", 1, "s"),
+    ("mass_kg", 1, "kg"),
+    ("inertia_diag_kg_m2", 3, "kg m^2"),
+    ("force_dist_ned_N", 3, "N"),         # external disturbance force acting now (incl. wind drag)
+    ("moment_dist_frd_Nm", 3, "N m"),     # external disturbance moment acting now
+    ("x_ned_m", 3, "m"),                  # true position
+    ("v_ned_m_s", 3, "m/s"),              # true velocity
+    ("wind_ned_m_s", 3, "m/s"),           # air velocity over ground at the vehicle
+)
+
+CONTROLLER_CODES: Mapping[str, int] = {"geometric": 0, "geometric-integral": 1, "sanm": 2}
+PHASE_CODES: Mapping[str, int] = {
+    "idle": 0, "prestream": 1, "arming": 2, "takeoff": 3, "trajectory": 4,
+    "land": 5, "fallback": 6, "done": 7, "sim": 8,
+}
+
+# NAMED_VALUE_FLOAT names (max 10 chars) sent at low rate for ground stations.
+NAMED_VALUES: Mapping[str, str] = {
+    "sanm_ex": "position error norm, m",
+    "sanm_eR": "attitude error norm",
+    "sanm_m": "mean m_bar, kg",
+    "sanm_sat": "share of saturated steps over the last second",
+    "sanm_rate": "control steps per second",
+}
+
+
+def _offsets(fields):
+    out, k = {}, 0
+    for name, n, _ in fields:
+        out[name] = (k, n)
+        k += n
+    if k > DEBUG_ARRAY_LEN:
+        raise AssertionError("layout longer than DEBUG_FLOAT_ARRAY")
+    return out, k
+
+
+_SANM_OFF, SANM_LEN = _offsets(SANM_FIELDS)
+_TRUTH_OFF, TRUTH_LEN = _offsets(TRUTH_FIELDS)
+
+
+def _layout(array_id: int):
+    if array_id == SANM_ARRAY_ID:
+        return _SANM_OFF
+    if array_id == TRUTH_ARRAY_ID:
+        return _TRUTH_OFF
+    raise KeyError(f"unknown DEBUG_FLOAT_ARRAY array_id {array_id}")
+
+
+def pack(array_id: int, values: Mapping[str, float | Sequence[float] | np.ndarray]) -> list[float]:
+    """Fill a 58-float list from named values; missing fields are NaN, unused slots 0."""
+    off = _layout(array_id)
+    data = [0.0] * DEBUG_ARRAY_LEN
+    for name, (k, n) in off.items():
+        data[k:k + n] = [math.nan] * n
+    for name, v in values.items():
+        if name not in off:
+            raise KeyError(f"field {name!r} is not in DEBUG_FLOAT_ARRAY {array_id}")
+        k, n = off[name]
+        arr = np.atleast_1d(np.asarray(v, dtype=float)).ravel()
+        if arr.size != n:
+            raise ValueError(f"field {name!r} needs {n} values, got {arr.size}")
+        data[k:k + n] = arr.tolist()
+    return data
+
+
+def unpack(array_id: int, data: Sequence[float]) -> dict[str, np.ndarray | float]:
+    """Split a 58-float DEBUG_FLOAT_ARRAY payload into named fields (scalars as float)."""
+    off = _layout(array_id)
+    out: dict[str, np.ndarray | float] = {}
+    for name, (k, n) in off.items():
+        out[name] = float(data[k]) if n == 1 else np.asarray(data[k:k + n], dtype=float)
+    return out

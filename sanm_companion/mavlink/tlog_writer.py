@@ -1,0 +1,68 @@
+"""Writing telemetry logs in pymavlink's standard ``.tlog`` format.
+
+A tlog is a plain concatenation of records: an 8-byte big-endian unsigned timestamp
+in microseconds, then the raw MAVLink packet bytes. pymavlink, MAVProxy and
+mavlogdump read it as-is.
+
+Each record goes to the file in one unbuffered ``write`` call, so a crash loses at
+most the record being written.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import time
+from typing import Callable
+
+__all__ = ["TlogWriter"]
+
+_TS = struct.Struct(">Q")
+
+
+class TlogWriter:
+    """Append-only tlog writer.
+
+    Args:
+        path: file to create (truncated if it exists); parent folders are created.
+        clock_us: timestamp source in microseconds; default wall time (as MAVProxy
+            writes). The in-process sim passes simulation time so logs are reproducible.
+
+    Nothing is opened until :meth:`open` (or the first :meth:`write`).
+    """
+
+    def __init__(self, path: str | os.PathLike, clock_us: Callable[[], int] | None = None):
+        self.path = os.fspath(path)
+        self._clock_us = clock_us or (lambda: int(time.time() * 1e6))
+        self._fd: int | None = None
+        self.records = 0
+
+    def open(self) -> "TlogWriter":
+        if self._fd is None:
+            parent = os.path.dirname(os.path.abspath(self.path))
+            os.makedirs(parent, exist_ok=True)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        return self
+
+    def write(self, packet: bytes | bytearray, t_us: int | None = None) -> None:
+        """Append one raw MAVLink packet stamped ``t_us`` (default: the clock)."""
+        if self._fd is None:
+            self.open()
+        stamp = self._clock_us() if t_us is None else int(t_us)
+        os.write(self._fd, _TS.pack(max(0, stamp)) + bytes(packet))
+        self.records += 1
+
+    def write_msg(self, msg, t_us: int | None = None) -> None:
+        """Append a packed pymavlink message (``msg.get_msgbuf()``)."""
+        self.write(msg.get_msgbuf(), t_us)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "TlogWriter":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()

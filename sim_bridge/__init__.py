@@ -1,0 +1,1 @@
+"""JSBSim quadrotor behind a PX4-like MAVLink autopilot emulation."""
