@@ -1,0 +1,244 @@
+"""The MAVLink edge of the companion: every wire-unit conversion lives here, and only here.
+
+Inside the project everything is SI, NED inertial, FRD body, quaternions ``[w, x, y, z]``
+mapping body FRD to NED. On the wire MAVLink uses microseconds, centi-degrees and
+per-message frame ids; this module converts once, in both directions, and refuses
+what it cannot convert (a non-finite field, an unknown frame) with :class:`CodecError`
+so that the caller can count and drop the message. A NaN never gets past this module
+into a :class:`~sanm_companion.core.types.VehicleState` or onto a motor.
+
+The functions build messages with a pymavlink ``MAVLink`` object (``mav``) supplied by
+the caller (the link owns the sequence numbers and source ids); they do not send. The
+messages shared with the in-process sim's logs (companion HEARTBEAT,
+SET_ACTUATOR_CONTROL_TARGET, DEBUG_FLOAT_ARRAY "SANM") are built here too and wrapped
+with the two identities of a flight by :class:`sanm_companion.app.sim_telemetry.TelemetryPacker`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import zlib
+from dataclasses import dataclass
+from typing import Sequence
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from sanm_companion.core.so3 import R_to_quat, quat_to_R  # noqa: E402
+from sanm_companion.core.types import VehicleState  # noqa: E402
+
+__all__ = [
+    "mavlink", "CodecError", "Heartbeat", "PX4_MAIN_MODES", "PX4_AUTO_SUB_MODES",
+    "COMPANION_COMPONENT_ID", "AUTOPILOT_COMPONENT_ID",
+    "odometry_to_state", "state_to_odometry", "decode_heartbeat", "px4_custom_mode",
+    "px4_mode_name", "actuator_setpoint", "companion_heartbeat", "statustext_chunks",
+    "command_long", "set_message_interval", "debug_float_array", "named_value_float",
+    "MAV_RESULT_NAMES", "SEVERITY",
+]
+
+COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1        # 1
+
+# PX4 custom_mode = main_mode << 16 | sub_mode << 24 (DESIGN.md section 5).
+PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5,
+                  "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB_MODES = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+_MAIN_NAMES = {v: k for k, v in PX4_MAIN_MODES.items()}
+_SUB_NAMES = {v: k for k, v in PX4_AUTO_SUB_MODES.items()}
+
+MAV_RESULT_NAMES = {
+    0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+    4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED",
+}
+
+SEVERITY = {
+    "emergency": mavlink.MAV_SEVERITY_EMERGENCY, "alert": mavlink.MAV_SEVERITY_ALERT,
+    "critical": mavlink.MAV_SEVERITY_CRITICAL, "error": mavlink.MAV_SEVERITY_ERROR,
+    "warning": mavlink.MAV_SEVERITY_WARNING, "notice": mavlink.MAV_SEVERITY_NOTICE,
+    "info": mavlink.MAV_SEVERITY_INFO, "debug": mavlink.MAV_SEVERITY_DEBUG,
+}
+
+class CodecError(ValueError):
+    """A message could not be converted (non-finite field, unknown frame, bad quaternion)."""
+
+
+# --------------------------------------------------------------------------- state in
+def odometry_to_state(msg) -> VehicleState:
+    """ODOMETRY (331) -> :class:`VehicleState` in SI.
+
+    Accepted frames: pose in ``MAV_FRAME_LOCAL_NED`` (1); twist (velocity) in
+    ``MAV_FRAME_BODY_FRD`` (12, as PX4 <= 1.13 sends it: rotated to NED here with the
+    message's own attitude) or ``MAV_FRAME_LOCAL_NED`` (1, as PX4 >= 1.14 may send it).
+    ``time_usec`` (us) becomes ``t_s``; ``q`` is ``[w, x, y, z]`` body FRD -> NED; body
+    rates are FRD rad/s on the wire already.
+
+    Raises:
+        CodecError: unknown frame id, a non-finite field, or a quaternion whose norm is
+            not within 1 % of one.
+    """
+    if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
+        raise CodecError(f"ODOMETRY frame_id {msg.frame_id} is not MAV_FRAME_LOCAL_NED (1)")
+    q = np.asarray(msg.q, dtype=float)
+    vals = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz,
+                     msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+    if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(q))):
+        raise CodecError("ODOMETRY has a non-finite field")
+    n = float(np.sqrt(q @ q))
+    if abs(n - 1.0) > 0.01:
+        raise CodecError(f"ODOMETRY quaternion norm {n:.4f} is not 1")
+    R = quat_to_R(q)
+    v = vals[3:6]
+    if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
+        v = R @ v
+    elif msg.child_frame_id != mavlink.MAV_FRAME_LOCAL_NED:
+        raise CodecError(f"ODOMETRY child_frame_id {msg.child_frame_id} is neither BODY_FRD (12) "
+                         "nor LOCAL_NED (1)")
+    return VehicleState(t_s=msg.time_usec * 1e-6, x_ned_m=vals[0:3].copy(), v_ned_m_s=np.array(v),
+                        R=R, Omega_frd_rad_s=vals[6:9].copy())
+
+
+def state_to_odometry(mav, state: VehicleState, *, velocity_frame: str = "body"):
+    """:class:`VehicleState` -> ODOMETRY message (the inverse of :func:`odometry_to_state`).
+
+    Args:
+        mav: pymavlink ``MAVLink`` object (source ids, sequence).
+        state: SI state; ``t_s`` goes out as ``time_usec = round(t_s * 1e6)``.
+        velocity_frame: ``"body"`` (child_frame_id BODY_FRD, as PX4 <= 1.13) or ``"ned"``.
+    """
+    R = np.asarray(state.R, dtype=float)
+    q = R_to_quat(R)
+    v = np.asarray(state.v_ned_m_s, dtype=float)
+    if velocity_frame == "body":
+        v, child = R.T @ v, mavlink.MAV_FRAME_BODY_FRD
+    elif velocity_frame == "ned":
+        child = mavlink.MAV_FRAME_LOCAL_NED
+    else:
+        raise ValueError(f"velocity_frame must be 'body' or 'ned', got {velocity_frame!r}")
+    x, w = state.x_ned_m, state.Omega_frd_rad_s
+    return mav.odometry_encode(
+        int(round(state.t_s * 1e6)), mavlink.MAV_FRAME_LOCAL_NED, child,
+        float(x[0]), float(x[1]), float(x[2]), [float(c) for c in q],
+        float(v[0]), float(v[1]), float(v[2]), float(w[0]), float(w[1]), float(w[2]),
+        _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+
+
+# --------------------------------------------------------------------------- heartbeat
+@dataclass(frozen=True)
+class Heartbeat:
+    """A decoded HEARTBEAT.
+
+    Attributes:
+        armed: ``MAV_MODE_FLAG_SAFETY_ARMED`` set in base_mode.
+        main_mode, sub_mode: PX4 main and sub mode from custom_mode (0 if not custom).
+        mode: readable name, e.g. ``"OFFBOARD"``, ``"AUTO.LAND"``.
+        mav_type, autopilot, system_status: raw enum values.
+    """
+
+    armed: bool
+    main_mode: int
+    sub_mode: int
+    mode: str
+    mav_type: int
+    autopilot: int
+    system_status: int
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == PX4_MAIN_MODES["OFFBOARD"]
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """PX4's custom_mode word: ``main << 16 | sub << 24``."""
+    return (int(main_mode) << 16) | (int(sub_mode) << 24)
+
+
+def px4_mode_name(main_mode: int, sub_mode: int) -> str:
+    """``"OFFBOARD"``, ``"AUTO.LAND"``, or ``"mode(main,sub)"`` when unknown."""
+    name = _MAIN_NAMES.get(main_mode)
+    if name is None:
+        return f"mode({main_mode},{sub_mode})"
+    if name == "AUTO":
+        return f"AUTO.{_SUB_NAMES.get(sub_mode, sub_mode)}"
+    return name
+
+
+def decode_heartbeat(msg) -> Heartbeat:
+    """HEARTBEAT (0) -> :class:`Heartbeat` (PX4 custom-mode encoding)."""
+    custom = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+    main = (msg.custom_mode >> 16) & 0xFF if custom else 0
+    sub = (msg.custom_mode >> 24) & 0xFF if custom else 0
+    return Heartbeat(armed=bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                     main_mode=main, sub_mode=sub, mode=px4_mode_name(main, sub),
+                     mav_type=msg.type, autopilot=msg.autopilot, system_status=msg.system_status)
+
+
+def companion_heartbeat(mav):
+    """HEARTBEAT of an onboard computer: MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID."""
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                0, 0, mavlink.MAV_STATE_ACTIVE)
+
+
+# --------------------------------------------------------------------------- setpoints out
+def actuator_setpoint(mav, t_state_us: int, motor_cmd: Sequence[float], target_system: int,
+                      target_component: int):
+    """SET_ACTUATOR_CONTROL_TARGET (139), group 0: ``controls[i]`` = motor ``i`` command.
+
+    Args:
+        t_state_us: ``time_usec`` of the state message this setpoint answers, us (echoed so
+            the vehicle or a sniffer can match setpoint to state).
+        motor_cmd: normalized motor commands in [0, 1], actuator order, up to 8 values;
+            clamped to [0, 1]; unused slots 0.
+
+    Raises:
+        CodecError: a non-finite command (a NaN never reaches a motor) or more than 8.
+    """
+    u = [float(c) for c in np.asarray(motor_cmd, dtype=float).reshape(-1)]
+    if len(u) > 8:
+        raise CodecError(f"{len(u)} motor commands do not fit SET_ACTUATOR_CONTROL_TARGET (8)")
+    if not all(math.isfinite(c) for c in u):
+        raise CodecError(f"refusing to send a non-finite motor command {u}")
+    u = [min(1.0, max(0.0, c)) for c in u] + [0.0] * (8 - len(u))
+    return mav.set_actuator_control_target_encode(int(t_state_us), 0, target_system, target_component, u)
+
+
+# --------------------------------------------------------------------------- commands
+def command_long(mav, target_system: int, target_component: int, command: int,
+                 params: Sequence[float], confirmation: int = 0):
+    """COMMAND_LONG with up to 7 params (missing ones are 0)."""
+    p = [float(x) for x in params] + [0.0] * (7 - len(params))
+    return mav.command_long_encode(target_system, target_component, int(command), int(confirmation), *p)
+
+
+def set_message_interval(mav, target_system: int, target_component: int, message_id: int,
+                         rate_hz: float, confirmation: int = 0):
+    """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 message id, param2 interval in us."""
+    interval_us = -1.0 if rate_hz <= 0 else 1e6 / float(rate_hz)
+    return command_long(mav, target_system, target_component, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        [float(message_id), interval_us], confirmation)
+
+
+# --------------------------------------------------------------------------- telemetry out
+def statustext_chunks(mav, text: str, severity: str = "info") -> list:
+    """STATUSTEXT message(s) for ``text``: 50 bytes each, MAVLink 2 ``id``/``chunk_seq`` if longer."""
+    sev = SEVERITY[severity]
+    data = text.encode("utf-8", "replace")
+    if len(data) <= 50:
+        return [mav.statustext_encode(sev, data)]
+    text_id = (zlib.crc32(data) & 0xFFFE) + 1
+    chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+    return [mav.statustext_encode(sev, c, text_id, k) for k, c in enumerate(chunks)]
+
+
+def debug_float_array(mav, t_state_us: int, name: str, array_id: int, data: Sequence[float]):
+    """DEBUG_FLOAT_ARRAY (350): ``name`` (<= 10 chars), ``array_id``, 58 floats."""
+    return mav.debug_float_array_encode(int(t_state_us), name.encode("ascii"), int(array_id), list(data))
+
+
+def named_value_float(mav, time_boot_ms: int, name: str, value: float):
+    """NAMED_VALUE_FLOAT (251): ``name`` (<= 10 chars), float ``value``."""
+    if len(name) > 10:
+        raise ValueError(f"NAMED_VALUE_FLOAT name {name!r} longer than 10 characters")
+    return mav.named_value_float_encode(int(time_boot_ms) & 0xFFFFFFFF, name.encode("ascii"), float(value))
