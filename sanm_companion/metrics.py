@@ -1,0 +1,173 @@
+"""Tracking metrics: position RMSE and maximum, attitude RMSE, saturation share, per phase.
+
+One implementation shared by the in-process sim (``sanm-companion sim``), the log
+tools and the evaluation suite, so a number means the same thing everywhere.
+
+Definitions (all over the selected samples, equally weighted; the control loop
+samples at a fixed rate, so sample weighting equals time weighting there):
+
+* position error norm ``|e_x|``, m, with ``e_x = x - x_d`` (NED);
+  ``rmse_pos_m = sqrt(mean |e_x|^2)``, ``max_pos_err_m = max |e_x|``;
+  ``rmse_pos_axis_m[j] = sqrt(mean e_x[j]^2)`` (so ``rmse_pos_m^2 = sum_j rmse_pos_axis_m[j]^2``);
+* attitude error angle: the angle of the relative rotation ``R_c^T R`` between the
+  commanded attitude ``R_c`` and the attitude ``R``, degrees;
+  ``rmse_att_deg = sqrt(mean angle^2)``, ``max_att_deg = max angle``;
+* ``saturation_frac``: share of control steps in which any rotor was clipped.
+
+Pure numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Mapping
+
+import numpy as np
+
+__all__ = [
+    "TrackingMetrics", "attitude_angle_rad", "tracking_metrics", "metrics_per_phase",
+]
+
+
+@dataclass(frozen=True)
+class TrackingMetrics:
+    """Tracking quality over a set of control samples.
+
+    Attributes:
+        n_samples: number of samples used (0 gives NaN metrics).
+        t_start_s, t_end_s: time of the first and last sample used, s (NaN if none).
+        rmse_pos_m: root mean square of ``|e_x|``, m.
+        max_pos_err_m: maximum of ``|e_x|``, m.
+        rmse_pos_axis_m: per-axis RMS of ``e_x``, NED, m, (3,) as a tuple.
+        rmse_att_deg: root mean square of the attitude error angle, deg (NaN if not given).
+        max_att_deg: maximum attitude error angle, deg (NaN if not given).
+        saturation_frac: share of samples with a saturated rotor, in [0, 1] (NaN if not given).
+    """
+
+    n_samples: int
+    t_start_s: float
+    t_end_s: float
+    rmse_pos_m: float
+    max_pos_err_m: float
+    rmse_pos_axis_m: tuple[float, float, float]
+    rmse_att_deg: float
+    max_att_deg: float
+    saturation_frac: float
+
+    def as_dict(self) -> dict:
+        """Plain-Python dict (JSON-serialisable; NaN stays NaN)."""
+        d = asdict(self)
+        d["rmse_pos_axis_m"] = list(self.rmse_pos_axis_m)
+        return d
+
+
+def attitude_angle_rad(R: np.ndarray, R_c: np.ndarray) -> np.ndarray:
+    """Angle of ``R_c^T R`` for a batch of attitude pairs, rad, in [0, pi].
+
+    Uses ``atan2(|sin|, cos)`` from the skew and trace parts of ``R_c^T R``, which
+    keeps full precision for small angles (``acos`` of the trace loses it below
+    about 1e-4 rad).
+
+    Args:
+        R: attitudes, body FRD -> NED, shape (N, 3, 3) or (3, 3).
+        R_c: commanded attitudes, same shape.
+
+    Returns:
+        angles, shape (N,) (or a 0-d array for single matrices).
+    """
+    R = np.asarray(R, dtype=float)
+    R_c = np.asarray(R_c, dtype=float)
+    E = np.einsum("...ki,...kj->...ij", R_c, R)  # R_c^T R
+    cos = 0.5 * (np.trace(E, axis1=-2, axis2=-1) - 1.0)
+    s = 0.5 * np.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0],
+                        E[..., 1, 0] - E[..., 0, 1]], axis=-1)
+    sin = np.linalg.norm(s, axis=-1)
+    return np.arctan2(sin, cos)
+
+
+def tracking_metrics(t_s: np.ndarray, e_x_m: np.ndarray, att_err_rad: np.ndarray | None = None,
+                     saturated: np.ndarray | None = None, *, t_from_s: float = -math.inf,
+                     t_to_s: float = math.inf, mask: np.ndarray | None = None) -> TrackingMetrics:
+    """Metrics of the samples with ``t_from_s <= t_s <= t_to_s`` (and ``mask``, if given).
+
+    Args:
+        t_s: sample times, s, shape (N,).
+        e_x_m: position errors ``x - x_d``, NED, m, shape (N, 3).
+        att_err_rad: attitude error angles, rad, shape (N,) (see :func:`attitude_angle_rad`);
+            None leaves the attitude metrics NaN.
+        saturated: saturation flags (bool or 0/1), shape (N,); None leaves
+            ``saturation_frac`` NaN.
+        t_from_s, t_to_s: inclusive time window, s (e.g. ``t_from_s = settle_s``).
+        mask: extra boolean selection, shape (N,) (e.g. one flight phase).
+
+    Non-finite position errors are not dropped: they make the metrics NaN, so a
+    diverged run cannot look good.
+    """
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    e = np.asarray(e_x_m, dtype=float).reshape(-1, 3)
+    if e.shape[0] != t.shape[0]:
+        raise ValueError(f"e_x_m has {e.shape[0]} rows, t_s has {t.shape[0]} samples")
+    sel = (t >= t_from_s) & (t <= t_to_s)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool).reshape(-1)
+        if mask.shape != t.shape:
+            raise ValueError("mask must have one entry per sample")
+        sel &= mask
+    n = int(np.count_nonzero(sel))
+    nan = math.nan
+    if n == 0:
+        return TrackingMetrics(0, nan, nan, nan, nan, (nan, nan, nan), nan, nan, nan)
+    es = e[sel]
+    sq = np.einsum("ij,ij->i", es, es)
+    axis = np.sqrt(np.mean(es * es, axis=0))
+    rmse_att = max_att = sat = nan
+    if att_err_rad is not None:
+        a = np.asarray(att_err_rad, dtype=float).reshape(-1)
+        if a.shape != t.shape:
+            raise ValueError("att_err_rad must have one entry per sample")
+        a_deg = np.degrees(a[sel])
+        rmse_att = float(np.sqrt(np.mean(a_deg * a_deg)))
+        max_att = float(np.max(a_deg))
+    if saturated is not None:
+        s = np.asarray(saturated, dtype=float).reshape(-1)
+        if s.shape != t.shape:
+            raise ValueError("saturated must have one entry per sample")
+        sat = float(np.mean(s[sel] != 0.0))
+    ts = t[sel]
+    return TrackingMetrics(
+        n_samples=n, t_start_s=float(ts[0]), t_end_s=float(ts[-1]),
+        rmse_pos_m=float(np.sqrt(np.mean(sq))), max_pos_err_m=float(np.sqrt(np.max(sq))),
+        rmse_pos_axis_m=(float(axis[0]), float(axis[1]), float(axis[2])),
+        rmse_att_deg=rmse_att, max_att_deg=max_att, saturation_frac=sat,
+    )
+
+
+def metrics_per_phase(phase: np.ndarray, t_s: np.ndarray, e_x_m: np.ndarray,
+                      att_err_rad: np.ndarray | None = None, saturated: np.ndarray | None = None,
+                      *, names: Mapping[str, int] | None = None,
+                      t_from_s: float = -math.inf) -> dict[str, TrackingMetrics]:
+    """:func:`tracking_metrics` for each flight phase present in ``phase``.
+
+    Args:
+        phase: phase code per sample, shape (N,) (``sanm_companion.mavlink.layout.PHASE_CODES``).
+        names: code table name -> code; default the layout's ``PHASE_CODES``. Codes not
+            in the table are reported as ``"phase<code>"``.
+        t_from_s: drop samples before this time, s.
+        Others as :func:`tracking_metrics`.
+
+    Returns:
+        phase name -> metrics, in order of first appearance.
+    """
+    if names is None:
+        from sanm_companion.mavlink.layout import PHASE_CODES as names
+    by_code = {int(c): n for n, c in names.items()}
+    p = np.asarray(phase, dtype=float).reshape(-1)
+    out: dict[str, TrackingMetrics] = {}
+    finite = p[np.isfinite(p)].astype(int)
+    _, first = np.unique(finite, return_index=True)
+    for code in finite[np.sort(first)]:
+        name = by_code.get(int(code), f"phase{int(code)}")
+        out[name] = tracking_metrics(t_s, e_x_m, att_err_rad, saturated, t_from_s=t_from_s,
+                                     mask=p == code)
+    return out
