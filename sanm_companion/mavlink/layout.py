@@ -73,7 +73,7 @@ TRUTH_FIELDS: tuple[tuple[str, int, str], ...] = (
 CONTROLLER_CODES: Mapping[str, int] = {"geometric": 0, "geometric-integral": 1, "sanm": 2}
 PHASE_CODES: Mapping[str, int] = {
     "idle": 0, "prestream": 1, "arming": 2, "takeoff": 3, "trajectory": 4,
-    "land": 5, "fallback": 6, "done": 7, "sim": 8,
+    "land": 5, "fallback": 6, "done": 7, "sim": 8, "hold": 9,
 }
 
 # NAMED_VALUE_FLOAT names (max 10 chars) sent at low rate for ground stations.

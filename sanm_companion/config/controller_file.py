@@ -1,0 +1,283 @@
+"""Controller settings: ``configs/controllers/*.toml`` -> :class:`ControllerConfig`.
+
+Gains are at acceleration level (per unit mass / inertia), as SANM's laws are written;
+the geometric baselines multiply them by the nominal mass and inertia, so every
+controller shares the same gains where the structure is the same.
+
+File format (every key optional except where marked; defaults in ``default.toml``)::
+
+    [position]
+    k_p_s2 = [16.0, 16.0, 16.0]     # per NED axis, 1/s^2
+    k_d_s = [5.6, 5.6, 5.6]         # 1/s
+    [attitude]
+    k_R_s2 = 107.0                  # 1/s^2
+    k_Omega_s = 31.0                # 1/s
+    [integral]                      # geometric-integral only
+    k_i_x_s3 = [4.0, 4.0, 4.0]      # position integral gain, 1/s^3
+    k_i_R_s2 = 40.0                 # attitude integral gain (on e_Omega + c_R e_R), 1/s^2
+    limit_x_m_s = 2.0               # |integral of e_x| bound per axis, m s
+    limit_R_rad = 1.0               # |integral of e_Omega + c_R e_R| bound per axis, rad
+    [sanm]
+    c_R_s = 2.0                     # c_R, 1/s
+    Q_diag = [1.0, 1.0]             # Q_j = diag(q1, q2), same for every axis
+    eta_m = 2.0                     # mass slice adaptation constant
+    eta_J = 0.02                    # inertia slice adaptation constant
+    m_max_ratio = 2.0               # m_max = ratio * nominal mass
+    m_min_ratio = 0.5               # lower projection bound (the proof assumes one)
+    J_max_ratio = 3.0
+    J_min_ratio = 0.3
+    s_m = 0.5                       # scaling factor of the m_max case
+    s_J = 0.05
+    gamma_x = [40.0, 40.0, 40.0]    # W_x learning rates per axis
+    gamma_R = [200.0, 200.0, 200.0] # W_R learning rates per axis
+    r_w_x = 20.0                    # |W_x| bound (projection)
+    r_w_R = 200.0                   # |W_R| bound (projection)
+    dt_max_s = 0.05                 # longest step the laws integrate over
+    [sanm.slices]                   # each of the 12 slices on or off, per axis
+    mass = [true, true, true]
+    inertia = [true, true, true]
+    net_x = [true, true, true]
+    net_R = [true, true, true]
+    [sanm.network_x]
+    neurons = 5                     # or give centres/widths explicitly
+    input_scale = [0.5, 1.0]        # (e_x m, e_v m/s) that map to 1.0
+    centres = [[0,0],[1,1],...]     # optional, (l, 2) in scaled units
+    widths = [1.0, ...]             # optional, (l,) in scaled units
+    [sanm.network_R]
+    neurons = 5
+    input_scale = [0.2, 2.0]        # (e_R, e_Omega rad/s)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from sanm_companion.config.paths import resolve_config
+from sanm_companion.config.validate import ConfigError, Table
+
+__all__ = [
+    "ControllerConfig", "SanmConfig", "NetworkConfig", "SliceMask", "IntegralConfig",
+    "load_controller_config", "controller_config_from_table", "default_centres",
+]
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """One family of 2-input RBF networks (three per family, one per axis).
+
+    Attributes:
+        centres: neuron centres c_k in scaled input units, (l, 2).
+        widths: Gaussian widths b_k in scaled input units, (l,).
+        input_scale: physical input value mapping to 1.0, per input, (2,).
+    """
+
+    centres: np.ndarray
+    widths: np.ndarray
+    input_scale: np.ndarray
+
+    @property
+    def neurons(self) -> int:
+        return int(self.centres.shape[0])
+
+
+@dataclass(frozen=True)
+class SliceMask:
+    """Which of the 12 SANM slices adapt (per axis j = 1..3). A disabled slice holds its
+    initial value: m_bar = J_bar = nominal, phi_bar = 0."""
+
+    mass: tuple[bool, bool, bool] = (True, True, True)
+    inertia: tuple[bool, bool, bool] = (True, True, True)
+    net_x: tuple[bool, bool, bool] = (True, True, True)
+    net_R: tuple[bool, bool, bool] = (True, True, True)
+
+
+@dataclass(frozen=True)
+class SanmConfig:
+    c_R_s: float
+    Q_diag: tuple[float, float]
+    eta_m: float
+    eta_J: float
+    m_max_ratio: float
+    m_min_ratio: float
+    J_max_ratio: float
+    J_min_ratio: float
+    s_m: float
+    s_J: float
+    gamma_x: np.ndarray
+    gamma_R: np.ndarray
+    r_w_x: float
+    r_w_R: float
+    dt_max_s: float
+    slices: SliceMask
+    network_x: NetworkConfig
+    network_R: NetworkConfig
+
+
+@dataclass(frozen=True)
+class IntegralConfig:
+    k_i_x_s3: np.ndarray
+    k_i_R_s2: float
+    limit_x_m_s: float
+    limit_R_rad: float
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """All controller settings (gains at acceleration level).
+
+    Attributes:
+        k_p_s2, k_d_s: translational PD gains per NED axis, (3,) each.
+        k_R_s2, k_Omega_s: rotational PD gains.
+        integral: geometric-integral settings.
+        sanm: SANM settings.
+        source: file the settings came from.
+    """
+
+    k_p_s2: np.ndarray
+    k_d_s: np.ndarray
+    k_R_s2: float
+    k_Omega_s: float
+    integral: IntegralConfig
+    sanm: SanmConfig
+    source: str = "<dict>"
+
+    def with_sanm(self, *, neurons: int | None = None, slices: SliceMask | None = None,
+                  **changes) -> "ControllerConfig":
+        """A copy with SANM settings changed (ablations, neuron-count sweeps).
+
+        ``neurons`` regenerates both networks' centres and widths with
+        :func:`default_centres`; other keyword arguments replace SanmConfig fields.
+        """
+        s = self.sanm
+        if neurons is not None:
+            c, w = default_centres(neurons)
+            s = replace(s, network_x=replace(s.network_x, centres=c, widths=w),
+                        network_R=replace(s.network_R, centres=c.copy(), widths=w.copy()))
+        if slices is not None:
+            s = replace(s, slices=slices)
+        if changes:
+            s = replace(s, **changes)
+        return replace(self, sanm=s)
+
+
+def default_centres(neurons: int) -> tuple[np.ndarray, np.ndarray]:
+    """Default RBF centres and widths in scaled input units.
+
+    * a perfect square l = k^2 (1, 4, 9, 25, ...): a k x k grid over [-1, 1]^2, width =
+      grid spacing (for l = 1: the origin, width 1);
+    * l = 5 (the paper's count): the origin and the four corners (+-1, +-1), width 1;
+    * otherwise: l points evenly on the anti-diagonal from (-1, 1) to (1, -1), where the
+      error of a well-damped PD axis travels (e_v ~ -lambda e_x), width = spacing.
+
+    Returns:
+        centres (l, 2), widths (l,).
+    """
+    if neurons < 1:
+        raise ValueError(f"neurons must be >= 1, got {neurons}")
+    k = int(round(math.sqrt(neurons)))
+    if neurons == 5:
+        c = np.array([[0.0, 0.0], [1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+        return c, np.ones(5)
+    if k * k == neurons:
+        if k == 1:
+            return np.zeros((1, 2)), np.ones(1)
+        g = np.linspace(-1.0, 1.0, k)
+        c = np.array([[a, b] for a in g for b in g])
+        return c, np.full(neurons, g[1] - g[0])
+    s = np.linspace(-1.0, 1.0, neurons)
+    c = np.stack([s, -s], axis=1)
+    return c, np.full(neurons, math.sqrt(2.0) * (s[1] - s[0]))
+
+
+def load_controller_config(name_or_path: str | os.PathLike = "default",
+                           relative_to: Path | None = None) -> ControllerConfig:
+    """Load controller settings by built-in name (``"default"``) or path."""
+    path = resolve_config(name_or_path, "controllers", relative_to)
+    return controller_config_from_table(Table.load(path))
+
+
+def _network(t: Table, default_scale) -> NetworkConfig:
+    neurons = t.int("neurons", 5, lo=1, hi=400)
+    scale = t.vector("input_scale", 2, default_scale, lo=0.0, lo_open=True)
+    c_def, w_def = default_centres(neurons)
+    if t.has("centres"):
+        c = t.matrix("centres", (None, 2))
+        if t.has("neurons") and len(c) != neurons:
+            raise t.error("centres", f"{len(c)} centres given but neurons = {neurons}")
+    else:
+        c = c_def
+    if t.has("widths"):
+        w = t.vector("widths", len(c), lo=0.0, lo_open=True)
+    else:
+        w = w_def if len(c) == len(c_def) else np.ones(len(c))
+    t.done()
+    return NetworkConfig(c, w, scale)
+
+
+def _bools(t: Table, key: str) -> tuple[bool, bool, bool]:
+    v = t.raw(key, [True, True, True])
+    if isinstance(v, bool):
+        return (v, v, v)
+    if not isinstance(v, list) or len(v) != 3 or not all(isinstance(x, bool) for x in v):
+        raise t.error(key, "expected true/false or a list of 3 booleans (per axis)")
+    return (v[0], v[1], v[2])
+
+
+def controller_config_from_table(t: Table) -> ControllerConfig:
+    """Validate a parsed controller file; refuses unknown keys and out-of-range values."""
+    pos = t.section("position", {})
+    k_p = pos.vector("k_p_s2", 3, [16.0, 16.0, 16.0], lo=0.0, lo_open=True)
+    k_d = pos.vector("k_d_s", 3, [5.6, 5.6, 5.6], lo=0.0, lo_open=True)
+    pos.done()
+    att = t.section("attitude", {})
+    k_R = att.float("k_R_s2", 107.0, lo=0.0, lo_open=True)
+    k_Om = att.float("k_Omega_s", 31.0, lo=0.0, lo_open=True)
+    att.done()
+    it = t.section("integral", {})
+    integral = IntegralConfig(
+        k_i_x_s3=it.vector("k_i_x_s3", 3, [4.0, 4.0, 4.0], lo=0.0),
+        k_i_R_s2=it.float("k_i_R_s2", 40.0, lo=0.0),
+        limit_x_m_s=it.float("limit_x_m_s", 2.0, lo=0.0, lo_open=True),
+        limit_R_rad=it.float("limit_R_rad", 1.0, lo=0.0, lo_open=True),
+    )
+    it.done()
+    s = t.section("sanm", {})
+    c_R = s.float("c_R_s", 2.0, lo=0.0, lo_open=True)
+    if c_R >= k_Om:
+        raise s.error("c_R_s", f"must be below attitude.k_Omega_s = {k_Om} (stability condition on c_R)")
+    Q = s.vector("Q_diag", 2, [1.0, 1.0], lo=0.0, lo_open=True)
+    sl = s.section("slices", {})
+    slices = SliceMask(_bools(sl, "mass"), _bools(sl, "inertia"), _bools(sl, "net_x"), _bools(sl, "net_R"))
+    sl.done()
+    m_min = s.float("m_min_ratio", 0.5, lo=0.0, lo_open=True, hi=1.0)
+    m_max = s.float("m_max_ratio", 2.0, lo=1.0)
+    J_min = s.float("J_min_ratio", 0.3, lo=0.0, lo_open=True, hi=1.0)
+    J_max = s.float("J_max_ratio", 3.0, lo=1.0)
+    sanm = SanmConfig(
+        c_R_s=c_R,
+        Q_diag=(float(Q[0]), float(Q[1])),
+        eta_m=s.float("eta_m", 2.0, lo=0.0, lo_open=True),
+        eta_J=s.float("eta_J", 0.02, lo=0.0, lo_open=True),
+        m_max_ratio=m_max,
+        m_min_ratio=m_min,
+        J_max_ratio=J_max,
+        J_min_ratio=J_min,
+        s_m=s.float("s_m", 0.5, lo=0.0),
+        s_J=s.float("s_J", 0.05, lo=0.0),
+        gamma_x=s.vector("gamma_x", 3, [40.0, 40.0, 40.0], lo=0.0),
+        gamma_R=s.vector("gamma_R", 3, [200.0, 200.0, 200.0], lo=0.0),
+        r_w_x=s.float("r_w_x", 20.0, lo=0.0, lo_open=True),
+        r_w_R=s.float("r_w_R", 200.0, lo=0.0, lo_open=True),
+        dt_max_s=s.float("dt_max_s", 0.05, lo=0.0, lo_open=True, hi=1.0),
+        slices=slices,
+        network_x=_network(s.section("network_x", {}), [0.5, 1.0]),
+        network_R=_network(s.section("network_R", {}), [0.2, 2.0]),
+    )
+    s.done()
+    t.done()
+    return ControllerConfig(k_p, k_d, k_R, k_Om, integral, sanm, source=t.file)

@@ -1,0 +1,327 @@
+"""SANM: Sliced Adaptive-Neuro Mapping on geometric SE(3) control (paper section III).
+
+Per axis j = 1..3 (NED for translation, FRD for rotation), with
+E_xj = (e_x[j], e_v[j]), B = (0, 1)^T and P_j solving Lambda_j^T P_j + P_j Lambda_j = -Q_j:
+
+Wrench (eqs. Fd, Md)::
+
+    F_d[j] = m_bar[j] (-k_p[j] e_x[j] - k_d[j] e_v[j] + xdd_d[j] - g delta_j3 - phi_x_bar[j])
+    M_d[j] = J_bar[j] (-k_R e_R[j] - k_Omega e_Omega[j] - ([Omega]x R^T R_c Omega_c)[j]
+                       + (R^T R_c Omegadot_c)[j] - phi_R_bar[j]
+                       + (J^-1 [Omega]x J Omega)[j]        # Scenario 1 (J known) only)
+
+Mass and inertia slices (eqs. Adaptive Law of mass / Inertia Tensor), reciprocal form::
+
+    s_mj = E_xj^T P_j B F_d[j]
+    m_bar'[j] = -(m_bar[j]^2 / eta_m) s_mj        if s_mj > 0 or m_bar[j] < m_max
+              = -s_m m_bar[j]^2 / eta_m           if s_mj <= 0 and m_bar[j] >= m_max
+    (same for J_bar with s_Jj = (e_Omega[j] + c_R e_R[j]) M_d[j], eta_J, J_max[j], s_J)
+
+Network slices (eqs. Phi_hat, Estimated Weights)::
+
+    phi_x_bar[j] = W_xj^T h(x_xj),   x_xj = E_xj
+    phi_R_bar[j] = W_Rj^T h(x_Rj),   x_Rj = (e_R[j], e_Omega[j])
+    h_k(x) = exp(-|x - c_k|^2 / (2 b_k^2))
+    W_xj' = gamma_xj E_xj^T P_j B h(x_xj)
+    W_Rj' = gamma_Rj (e_Omega[j] + c_R e_R[j]) h(x_Rj)
+
+Choices the paper leaves open (docs/controller.md explains each):
+    * discretisation: explicit Euler with the measured dt (capped at dt_max_s); the
+      mass/inertia laws are integrated in reciprocal form, where they are linear:
+      d(1/m_bar)/dt = s/eta_m (or s_m/eta_m in the bound case);
+    * a lower projection bound m_min, J_min (the proof assumes m_min <= m_bar);
+    * |W| <= r_w enforced by radial projection after each step (separate r_w for the
+      translational and rotational families, whose outputs have different units);
+    * network inputs divided by ``input_scale`` so centres and widths are unitless;
+    * anti-windup: while the allocation cannot deliver the thrust, the translational
+      slices hold; while it cannot deliver M_d[j], rotational slice j holds;
+    * R_c, Omega_c, Omegadot_c analytic (core/attitude_command.py) from F_d and its
+      model-predicted derivatives (m_bar and phi_bar held constant over the step).
+
+Implementation note: per-step math uses Python floats for the 3-vectors and numpy only
+for the (3, l) network arrays; this is what keeps a step near 50 us in CPython.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sanm_companion.config.controller_file import ControllerConfig
+from sanm_companion.core.allocation import allocation_from_params
+from sanm_companion.core.attitude_command import attitude_command_tuples
+from sanm_companion.core.controller_state import ControllerState
+from sanm_companion.core.errors import ControlInputError, ControlOutputError
+from sanm_companion.core.geometric import check_inputs, measured_dt
+from sanm_companion.core.lyapunov import lambda_matrix, solve_lyapunov
+from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
+from sanm_companion.core.types import ControlOutput, TrajectorySample, VehicleState
+
+__all__ = ["SanmController", "rbf"]
+
+
+def rbf(x_scaled: np.ndarray, centres: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """Gaussian activations h_k(x) = exp(-|x - c_k|^2 / (2 b_k^2)).
+
+    Args:
+        x_scaled: inputs (already divided by input_scale), (..., 2).
+        centres: (l, 2). widths: (l,).
+    Returns:
+        (..., l).
+    """
+    d = x_scaled[..., None, :] - centres
+    return np.exp(-(d * d).sum(-1) / (2.0 * widths * widths))
+
+
+_exp = math.exp
+
+
+def _dotl(a, b) -> float:
+    return sum([p * q for p, q in zip(a, b)])
+
+
+def _project_row(w, gain: float, h, r: float) -> list:
+    """One Euler step ``w + gain * h`` of a weight row, radially projected onto |w| <= r."""
+    if gain == 0.0:
+        return w
+    out = [wk + gain * hk for wk, hk in zip(w, h)]
+    n2 = sum([q * q for q in out])
+    if n2 > r * r:
+        k = r / math.sqrt(n2)
+        out = [q * k for q in out]
+    return out
+
+
+class SanmController:
+    """The SANM controller (12 slices) on geometric SE(3) control.
+
+    Args:
+        cfg: settings (gains at acceleration level, SANM constants).
+        nominal: the controller's nominal vehicle: initial m_bar, J_bar, the allocation's
+            geometry and c'_T, c'_M, and (Scenario 1) the J of the gyroscopic term.
+        J_known: Scenario 1 (True) compensates J^-1 [Omega]x J Omega with the nominal J;
+            Scenario 2 (False) leaves it to phi_R_bar.
+    """
+
+    def __init__(self, cfg: ControllerConfig, nominal: VehicleParams, J_known: bool = True):
+        self.name = "sanm"
+        self.cfg = cfg
+        self.nominal = nominal
+        self.J_known = bool(J_known)
+        s = cfg.sanm
+        self.m0 = nominal.mass_kg
+        self.J0 = np.asarray(nominal.inertia_diag_kg_m2, dtype=float)
+        self.kp = [float(k) for k in cfg.k_p_s2]
+        self.kd = [float(k) for k in cfg.k_d_s]
+        self.kR = float(cfg.k_R_s2)
+        self.kOm = float(cfg.k_Omega_s)
+        self.c_R = float(s.c_R_s)
+        Q = np.diag(s.Q_diag)
+        self.P = [solve_lyapunov(lambda_matrix(self.kp[j], self.kd[j]), Q) for j in range(3)]
+        self.p12 = [float(P[0, 1]) for P in self.P]
+        self.p22 = [float(P[1, 1]) for P in self.P]
+        self.inv_m_max = 1.0 / (s.m_max_ratio * self.m0)
+        self.inv_m_min = 1.0 / (s.m_min_ratio * self.m0)
+        self.inv_J_max = (1.0 / (s.J_max_ratio * self.J0)).tolist()
+        self.inv_J_min = (1.0 / (s.J_min_ratio * self.J0)).tolist()
+        self.nx = s.network_x
+        self.nR = s.network_R
+        self._inv_scale_x = 1.0 / s.network_x.input_scale
+        self._inv_scale_R = 1.0 / s.network_R.input_scale
+        self._inv2b2_x = 1.0 / (2.0 * s.network_x.widths ** 2)
+        self._inv2b2_R = 1.0 / (2.0 * s.network_R.widths ** 2)
+        self._sx_list = self._inv_scale_x.tolist()
+        self._sR_list = self._inv_scale_R.tolist()
+        self._cx_list = [tuple(c) for c in s.network_x.centres.tolist()]
+        self._cR_list = [tuple(c) for c in s.network_R.centres.tolist()]
+        self._ibx_list = self._inv2b2_x.tolist()
+        self._ibR_list = self._inv2b2_R.tolist()
+        self.mask = s.slices
+        self._mask_x = np.array(s.slices.net_x, dtype=float)[:, None]
+        self._mask_R = np.array(s.slices.net_R, dtype=float)[:, None]
+        self._gx = (s.gamma_x * np.array(s.slices.net_x, dtype=float)).tolist()
+        self._gR = (s.gamma_R * np.array(s.slices.net_R, dtype=float)).tolist()
+        self.alloc = allocation_from_params(nominal)
+        self._J0 = self.J0.tolist()
+
+    # ------------------------------------------------------------------ state
+    def initial_state(self) -> ControllerState:
+        """m_bar = nominal mass, J_bar = nominal inertia, all weights zero."""
+        return ControllerState(None, np.full(3, 1.0 / self.m0), 1.0 / self.J0,
+                               np.zeros((3, self.nx.neurons)), np.zeros((3, self.nR.neurons)))
+
+    def estimates(self, st: ControllerState, meas: VehicleState | None = None,
+                  ref: TrajectorySample | None = None) -> dict[str, np.ndarray]:
+        """Current estimates: m_bar (3,) kg, J_bar (3,) kg m^2, and phi_x_bar (3,) m/s^2,
+        phi_R_bar (3,) rad/s^2 (the networks evaluated at the errors of ``meas``/``ref``,
+        or at zero error if not given)."""
+        if meas is None or ref is None:
+            Xx = np.zeros((3, 2))
+            XR = np.zeros((3, 2))
+        else:
+            out = self.step(st.copy(), meas, ref)[1]
+            Xx = np.stack([out.e_x_m, out.e_v_m_s], 1)
+            XR = np.stack([out.e_R, out.e_Omega_rad_s], 1)
+        hx = rbf(Xx * self._inv_scale_x, self.nx.centres, self.nx.widths)
+        hR = rbf(XR * self._inv_scale_R, self.nR.centres, self.nR.widths)
+        return {"m_bar_kg": 1.0 / st.inv_m_bar, "J_bar_kg_m2": 1.0 / st.inv_J_bar,
+                "phi_x_bar_m_s2": (st.W_x * hx).sum(1), "phi_R_bar_rad_s2": (st.W_R * hR).sum(1)}
+
+    # ------------------------------------------------------------------ step
+    def step(self, st: ControllerState, meas: VehicleState, ref: TrajectorySample):
+        """One control step: (new state, ControlOutput, extras).
+
+        Returns a 2-tuple ``(new_state, output)``; ``self.last_phi`` holds the
+        (phi_x_bar, phi_R_bar) used in this step, (3,) each.
+
+        Raises:
+            ControlInputError: non-finite input or dt <= 0 (state unchanged).
+            ControlOutputError: non-finite wrench or command (nothing emitted).
+        """
+        x = meas.x_ned_m.tolist()
+        v = meas.v_ned_m_s.tolist()
+        R = meas.R.tolist()
+        Om = meas.Omega_frd_rad_s.tolist()
+        xd = ref.x_ned_m.tolist()
+        vd = ref.v_ned_m_s.tolist()
+        ad = ref.a_ned_m_s2.tolist()
+        jd = ref.j_ned_m_s3.tolist()
+        sd = ref.s_ned_m_s4.tolist()
+        b1 = ref.b1d.tolist()
+        b1_d = ref.b1d_dot.tolist()
+        b1_dd = ref.b1d_ddot.tolist()
+        total = (sum(x) + sum(v) + sum(R[0]) + sum(R[1]) + sum(R[2]) + sum(Om) + sum(xd) + sum(vd)
+                 + sum(ad) + sum(jd) + sum(sd) + sum(b1) + sum(b1_d) + sum(b1_dd) + meas.t_s)
+        if not math.isfinite(total):
+            check_inputs(meas, ref)  # names the offending field
+            raise ControlInputError("non-finite controller input")
+        dt = measured_dt(st, float(meas.t_s), self.cfg.sanm.dt_max_s)
+        g = GRAVITY_M_S2
+        kp0, kp1, kp2 = self.kp
+        kd0, kd1, kd2 = self.kd
+        ex = (x[0] - xd[0], x[1] - xd[1], x[2] - xd[2])
+        ev = (v[0] - vd[0], v[1] - vd[1], v[2] - vd[2])
+
+        # translational networks: phi_x_bar[j] = W_xj . h(E_xj)
+        hx = self._features(ex, ev, self._sx_list, self._cx_list, self._ibx_list)
+        Wx = st.W_x.tolist()
+        phix = (_dotl(Wx[0], hx[0]), _dotl(Wx[1], hx[1]), _dotl(Wx[2], hx[2]))
+
+        m0, m1, m2 = 1.0 / st.inv_m_bar
+        m0, m1, m2 = float(m0), float(m1), float(m2)
+        # eq. (Fd): F_d[j] = m_bar[j] (-K_j . E_xj + xdd_d[j] - g delta_j3 - phi_x_bar[j])
+        F = (m0 * (-kp0 * ex[0] - kd0 * ev[0] + ad[0] - phix[0]),
+             m1 * (-kp1 * ex[1] - kd1 * ev[1] + ad[1] - phix[1]),
+             m2 * (-kp2 * ex[2] - kd2 * ev[2] + ad[2] - g - phix[2]))
+        Re3 = (R[0][2], R[1][2], R[2][2])
+        f = -(F[0] * Re3[0] + F[1] * Re3[1] + F[2] * Re3[2])          # f_d = -F_d . R e3
+        # model-predicted acceleration error e_a and its derivative e_j (m_bar, phi held)
+        RhOe3 = (R[0][0] * Om[1] - R[0][1] * Om[0], R[1][0] * Om[1] - R[1][1] * Om[0],
+                 R[2][0] * Om[1] - R[2][1] * Om[0])                   # R [Omega]x e3
+        ea = (-f * Re3[0] / m0 + phix[0] - ad[0], -f * Re3[1] / m1 + phix[1] - ad[1],
+              -f * Re3[2] / m2 + phix[2] - ad[2] + g)
+        ej = (-(f / m0) * RhOe3[0] - jd[0], -(f / m1) * RhOe3[1] - jd[1], -(f / m2) * RhOe3[2] - jd[2])
+        F_dot = (m0 * (-kp0 * ev[0] - kd0 * ea[0] + jd[0]), m1 * (-kp1 * ev[1] - kd1 * ea[1] + jd[1]),
+                 m2 * (-kp2 * ev[2] - kd2 * ea[2] + jd[2]))
+        F_ddot = (m0 * (-kp0 * ea[0] - kd0 * ej[0] + sd[0]), m1 * (-kp1 * ea[1] - kd1 * ej[1] + sd[1]),
+                  m2 * (-kp2 * ea[2] - kd2 * ej[2] + sd[2]))
+        if not F[0] * F[0] + F[1] * F[1] + F[2] * F[2] > 0.0:
+            raise ControlOutputError("desired force F_d is zero: commanded attitude undefined")
+        Rc, Oc, Odc = attitude_command_tuples(F, F_dot, F_ddot, b1, b1_d, b1_dd)
+
+        # e_R = 1/2 (Rc^T R - R^T Rc)^vee with E = Rc^T R; R^T Rc = E^T
+        c0, c1, c2 = Rc
+        r0, r1, r2 = R
+        E = [[c0[i] * r0[k] + c1[i] * r1[k] + c2[i] * r2[k] for k in (0, 1, 2)] for i in (0, 1, 2)]
+        E0, E1, E2 = E
+        eR = (0.5 * (E2[1] - E1[2]), 0.5 * (E0[2] - E2[0]), 0.5 * (E1[0] - E0[1]))
+        w = (E0[0] * Oc[0] + E1[0] * Oc[1] + E2[0] * Oc[2], E0[1] * Oc[0] + E1[1] * Oc[1] + E2[1] * Oc[2],
+             E0[2] * Oc[0] + E1[2] * Oc[1] + E2[2] * Oc[2])                 # R^T Rc Omega_c
+        wd = (E0[0] * Odc[0] + E1[0] * Odc[1] + E2[0] * Odc[2], E0[1] * Odc[0] + E1[1] * Odc[1] + E2[1] * Odc[2],
+              E0[2] * Odc[0] + E1[2] * Odc[1] + E2[2] * Odc[2])             # R^T Rc Omegadot_c
+        eOm = (Om[0] - w[0], Om[1] - w[1], Om[2] - w[2])                    # e_Omega
+        Omxw = (Om[1] * w[2] - Om[2] * w[1], Om[2] * w[0] - Om[0] * w[2], Om[0] * w[1] - Om[1] * w[0])
+
+        # rotational networks: phi_R_bar[j] = W_Rj . h(e_R[j], e_Omega[j])
+        hR = self._features(eR, eOm, self._sR_list, self._cR_list, self._ibR_list)
+        WR = st.W_R.tolist()
+        phiR = (_dotl(WR[0], hR[0]), _dotl(WR[1], hR[1]), _dotl(WR[2], hR[2]))
+
+        if self.J_known:   # Scenario 1: + (J^-1 [Omega]x J Omega)[j] with the nominal J
+            J0, J1, J2 = self._J0
+            gyro = ((Om[1] * J2 * Om[2] - Om[2] * J1 * Om[1]) / J0, (Om[2] * J0 * Om[0] - Om[0] * J2 * Om[2]) / J1,
+                    (Om[0] * J1 * Om[1] - Om[1] * J0 * Om[0]) / J2)
+        else:
+            gyro = (0.0, 0.0, 0.0)
+        j0, j1, j2 = 1.0 / st.inv_J_bar
+        kR, kOm = self.kR, self.kOm
+        # eq. (Md)
+        M = (float(j0) * (-kR * eR[0] - kOm * eOm[0] - Omxw[0] + wd[0] - phiR[0] + gyro[0]),
+             float(j1) * (-kR * eR[1] - kOm * eOm[1] - Omxw[1] + wd[1] - phiR[1] + gyro[1]),
+             float(j2) * (-kR * eR[2] - kOm * eOm[2] - Omxw[2] + wd[2] - phiR[2] + gyro[2]))
+
+        res = self.alloc.allocate(f, M)
+        if not math.isfinite(F[0] + F[1] + F[2] + M[0] + M[1] + M[2] + float(res.motor_cmd.sum())):
+            raise ControlOutputError(f"sanm produced a non-finite command (F_d {F}, M_d {M})")
+
+        new = ControllerState(float(meas.t_s), st.inv_m_bar, st.inv_J_bar, st.W_x, st.W_R,
+                              st.int_x_m_s, st.int_R_rad, st.steps + 1, st.saturated_steps + int(res.saturated))
+        if dt > 0.0:
+            self._update(new, st, dt, ex, ev, eR, eOm, F, M, f, res, hx, hR, Wx, WR)
+        self.last_phi = (phix, phiR)
+        out = ControlOutput(res.motor_cmd, np.array(F), np.array(M), f, res.f_N, res.M_frd_Nm, res.saturated,
+                            np.array(Rc), np.array(Oc), np.array(ex), np.array(ev), np.array(eR), np.array(eOm))
+        return new, out
+
+    @staticmethod
+    def _features(a, b, scale, centres, inv2b2):
+        """RBF activations for the three axes' inputs (a[j], b[j]); lists (3, l)."""
+        sa, sb = scale
+        out = []
+        for j in (0, 1, 2):
+            xa = a[j] * sa
+            xb = b[j] * sb
+            out.append([_exp(-((xa - ca) * (xa - ca) + (xb - cb) * (xb - cb)) * ib)
+                        for (ca, cb), ib in zip(centres, inv2b2)])
+        return out
+
+    def _update(self, new, st, dt, ex, ev, eR, eOm, F, M, f, res, hx, hR, Wx, WR) -> None:
+        """Discrete adaptive laws (explicit Euler, measured dt) with projection and anti-windup."""
+        s = self.cfg.sanm
+        mask = self.mask
+        thrust_ok = abs(res.f_N - f) <= 1e-6 * max(1.0, abs(f))
+        M_ach = res.M_frd_Nm.tolist()
+        moment_ok = [abs(M_ach[j] - M[j]) <= 1e-6 + 1e-3 * abs(M[j]) for j in range(3)]
+        # E_xj^T P_j B and (e_Omega + c_R e_R)[j]
+        sx = [self.p12[j] * ex[j] + self.p22[j] * ev[j] for j in range(3)]
+        sR = [eOm[j] + self.c_R * eR[j] for j in range(3)]
+
+        inv_m = st.inv_m_bar.tolist()
+        inv_J = st.inv_J_bar.tolist()
+        for j in range(3):
+            if mask.mass[j] and thrust_ok:
+                sm = sx[j] * F[j]
+                if sm > 0.0 or inv_m[j] > self.inv_m_max:       # m_bar < m_max
+                    inv_m[j] += dt * sm / s.eta_m
+                else:                                            # s <= 0 and m_bar >= m_max
+                    inv_m[j] += dt * s.s_m / s.eta_m
+                # m_min <= m_bar (projection); m_bar <= 2 m_max as a hard backstop for one
+                # large step (the bound case above is what keeps m_bar near m_max)
+                inv_m[j] = min(max(inv_m[j], 0.5 * self.inv_m_max), self.inv_m_min)
+            if mask.inertia[j] and moment_ok[j]:
+                sj = sR[j] * M[j]
+                if sj > 0.0 or inv_J[j] > self.inv_J_max[j]:
+                    inv_J[j] += dt * sj / s.eta_J
+                else:
+                    inv_J[j] += dt * s.s_J / s.eta_J
+                inv_J[j] = min(max(inv_J[j], 0.5 * self.inv_J_max[j]), self.inv_J_min[j])
+        new.inv_m_bar = np.array(inv_m)
+        new.inv_J_bar = np.array(inv_J)
+
+        rx, rR = s.r_w_x, s.r_w_R
+        if thrust_ok:
+            new.W_x = np.array([_project_row(Wx[j], self._gx[j] * sx[j] * dt, hx[j], rx) for j in (0, 1, 2)])
+        new_WR = [_project_row(WR[j], self._gR[j] * sR[j] * dt, hR[j], rR) if moment_ok[j] else WR[j]
+                  for j in (0, 1, 2)]
+        new.W_R = np.array(new_WR)
