@@ -1,0 +1,468 @@
+"""The simulated multirotor: JSBSim rigid body + Python rotor model + disturbances.
+
+Usage::
+
+    from sanm_companion.config.vehicle_file import load_vehicle
+    from sim_bridge.vehicle import JSBSimQuad
+
+    with JSBSimQuad(load_vehicle("iris"), physics_rate_hz=1000.0, on_ground=False,
+                    initial_position_ned_m=(0, 0, -2)) as quad:   # context manager calls start()
+        quad.step(np.full(4, quad.hover_cmd), n_steps=4)         # hold commands for 4 ms
+        truth = quad.truth()                                      # VehicleTruth, SI NED/FRD
+
+Timing (see ``docs/vehicle.md``): a command passed to :meth:`JSBSimQuad.step` when the
+vehicle is at time ``t`` drives the motors from ``t + dt`` on (JSBSim integrates the
+forces it evaluated at the end of the previous ``run()``); this one-physics-step
+transport delay is reported as :attr:`JSBSimQuad.transport_delay_s`. Disturbance
+profiles are known functions of time and are applied without delay.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from typing import Sequence
+
+import numpy as np
+
+from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
+from sanm_companion.core.so3 import R_to_quat
+from sim_bridge.vehicle.disturbances import TURBULENCE_MODELS, DisturbanceSpec
+from sim_bridge.vehicle.motors import lag_coefficients
+from sim_bridge.vehicle.truth import VehicleTruth
+from sim_bridge.vehicle.xml_model import (
+    FT_M, LBF_N, MODEL_NAME, SLUG_KG, PayloadMass, build_aircraft_xml, frd_to_structural_m,
+)
+
+__all__ = ["JSBSimQuad"]
+
+_IN_M = 0.0254
+_NM_PER_LBFFT = LBF_N * FT_M
+_SLUGFT2_KGM2 = SLUG_KG * FT_M * FT_M
+
+
+class JSBSimQuad:
+    """A JSBSim X-quadrotor (any rotor count) built from :class:`VehicleParams`.
+
+    Args:
+        params: the TRUE vehicle (apply scenario deviations first, see
+            :func:`~sim_bridge.vehicle.disturbances.apply_deviations`).
+        disturbances: what acts on it; None for none.
+        physics_rate_hz: JSBSim integration rate, Hz (50 .. 10000).
+        seed: seeds JSBSim's random generator (turbulence); runs with equal seeds are identical.
+        initial_position_ned_m: start position, NED, m, (3,). The NED origin is on the
+            (flat, sea-level) ground, so the down component must be < 0 in the air.
+            With ``on_ground=True`` the down component must be 0: the landing gear sets it.
+        initial_yaw_rad: start heading, rad (roll = pitch = 0, at rest).
+        on_ground: start resting on the landing gear with the motors stopped; otherwise
+            start in the air with every motor at the speed that balances the true weight.
+
+    Raises:
+        ValueError: bad arguments (no I/O happens here; JSBSim is loaded by :meth:`start`).
+    """
+
+    def __init__(self, params: VehicleParams, disturbances: DisturbanceSpec | None = None,
+                 physics_rate_hz: float = 1000.0, seed: int = 0,
+                 initial_position_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
+                 initial_yaw_rad: float = 0.0, on_ground: bool = True):
+        if not (math.isfinite(physics_rate_hz) and 50.0 <= physics_rate_hz <= 10000.0):
+            raise ValueError(f"physics_rate_hz must be in [50, 10000], got {physics_rate_hz!r}")
+        x0 = np.asarray(initial_position_ned_m, dtype=float)
+        if x0.shape != (3,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"initial_position_ned_m must be 3 finite numbers, got {initial_position_ned_m!r}")
+        if not math.isfinite(initial_yaw_rad):
+            raise ValueError(f"initial_yaw_rad must be finite, got {initial_yaw_rad!r}")
+        if not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2 ** 31:
+            raise ValueError(f"seed must be an integer in [0, 2^31), got {seed!r}")
+        self.params = params
+        self.disturbances = disturbances if disturbances is not None else DisturbanceSpec()
+        n = len(params.rotors)
+        self.n_rotors = n
+        for e in self.disturbances.motor_efficiency:
+            if not 0 <= e.motor_index < n:
+                raise ValueError(f"motor efficiency entry for motor {e.motor_index + 1}, vehicle has {n} rotors")
+        if on_ground:
+            if params.ground is None:
+                raise ValueError(f"vehicle {params.name!r} has no [ground_contact]; cannot start on the ground")
+            if x0[2] != 0.0:
+                raise ValueError("on_ground=True: the down component of initial_position_ned_m must be 0 "
+                                 f"(the landing gear sets the height), got {x0[2]!r}")
+        else:
+            clearance = 0.0
+            if params.ground is not None:
+                clearance = max(p[2] for p in params.ground.positions_frd_m)
+            if -x0[2] <= clearance:
+                raise ValueError(f"on_ground=False needs the CG above {clearance!r} m "
+                                 f"(initial down position < {-clearance!r}), got {x0[2]!r}")
+        self.physics_rate_hz = float(physics_rate_hz)
+        self._dt = 1.0 / self.physics_rate_hz
+        self.seed = int(seed)
+        self.initial_position_ned_m = x0
+        self.initial_yaw_rad = float(initial_yaw_rad)
+        self.on_ground_at_start = bool(on_ground)
+
+        self._up, self._down = lag_coefficients(params.motor_tau_up_s, params.motor_tau_down_s, self._dt)
+        self._cT_lbf = params.c_T_N_per_radps2 / LBF_N
+        self._cM_lbfft = params.c_M_Nm_per_radps2 / _NM_PER_LBFFT
+        self._yaw_sign = [float(s) for s in params.rotor_yaw_signs]
+        self._omega_max = float(params.omega_max_rad_s)
+        m0 = params.mass_kg + self.disturbances.payload_mass_at_start_kg()
+        eff0 = self._efficiencies_at(0.0)
+        if sum(eff0) <= 0.0:
+            raise ValueError("every motor has zero efficiency at t = 0")
+        omega_h = math.sqrt(m0 * GRAVITY_M_S2 / (params.c_T_N_per_radps2 * sum(eff0)))
+        if omega_h > self._omega_max:
+            raise ValueError(f"true vehicle cannot hover: needs {omega_h:.0f} rad/s > omega_max {self._omega_max:.0f}")
+        self._omega_hover = omega_h
+        self._fdm = None
+        self._tmpdir: str | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dt_s(self) -> float:
+        """Physics step, s."""
+        return self._dt
+
+    @property
+    def t_s(self) -> float:
+        """Current simulation time, s (0 after :meth:`start`)."""
+        return self._k * self._dt
+
+    @property
+    def transport_delay_s(self) -> float:
+        """Delay from a :meth:`step` command to the motors seeing it, s (one physics step)."""
+        return self._dt
+
+    @property
+    def hover_cmd(self) -> float:
+        """Normalized command that balances the true initial weight with equal rotor speeds."""
+        return self._omega_hover / self._omega_max
+
+    @property
+    def started(self) -> bool:
+        """True between :meth:`start` and :meth:`close`."""
+        return self._fdm is not None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Write the XML to a temporary folder, load JSBSim, set the initial state, run_ic.
+
+        Raises:
+            RuntimeError: already started, or JSBSim refused the model.
+        """
+        if self._fdm is not None:
+            raise RuntimeError("JSBSimQuad already started")
+        import jsbsim  # local import: keep module import cheap and free of JSBSim's banner
+
+        p = self.params
+        dist = self.disturbances
+        payloads = [PayloadMass(f"payload{i}", ev.mass_kg, ev.location_frd_m, ev.kind == "drop")
+                    for i, ev in enumerate(dist.payloads)]
+        self._tmpdir = tempfile.mkdtemp(prefix="sanm_jsbsim_")
+        try:
+            folder = os.path.join(self._tmpdir, "aircraft", MODEL_NAME)
+            os.makedirs(folder)
+            with open(os.path.join(folder, MODEL_NAME + ".xml"), "w", encoding="utf-8") as fh:
+                fh.write(build_aircraft_xml(p, payloads))
+            jsbsim.FGJSBBase().debug_lvl = 0  # JSBSim's console chatter (process-wide setting)
+            fdm = jsbsim.FGFDMExec(self._tmpdir, None)
+            fdm.set_debug_level(0)
+            fdm.disable_output()
+            if not fdm.load_model(MODEL_NAME):
+                raise RuntimeError(f"JSBSim refused the generated model in {folder}")
+            fdm.set_dt(self._dt)
+            self._fdm = fdm
+            self._setup_ic(jsbsim)
+        except BaseException:
+            self._fdm = None
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+            raise
+
+    def close(self) -> None:
+        """Release JSBSim and remove the temporary folder (idempotent)."""
+        self._fdm = None
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+    def __enter__(self) -> "JSBSimQuad":
+        if self._fdm is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):  # pragma: no cover - best effort cleanup
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ setup
+    def _node(self, path: str):
+        node = self._pm.get_node(path, False)
+        if node is None:
+            raise RuntimeError(f"JSBSim property {path!r} not found")
+        return node
+
+    def _setup_ic(self, jsbsim) -> None:
+        fdm = self._fdm
+        p = self.params
+        dist = self.disturbances
+        self._pm = fdm.get_property_manager()
+        fdm["simulation/randomseed"] = float(self.seed)
+        fdm["atmosphere/randomseed"] = float(self.seed)
+
+        if self.on_ground_at_start:
+            g = p.ground
+            depth = float(np.mean([q[2] for q in g.positions_frd_m]))
+            m0 = p.mass_kg + dist.payload_mass_at_start_kg()
+            sag = m0 * GRAVITY_M_S2 / (len(g.positions_frd_m) * g.spring_N_per_m)
+            h0 = depth - sag
+        else:
+            h0 = -float(self.initial_position_ned_m[2])
+        self._ground_cg_height_m = h0
+        fdm["ic/lat-gc-deg"] = 0.0
+        fdm["ic/long-gc-deg"] = 0.0
+        fdm["ic/terrain-elevation-ft"] = 0.0
+        fdm["ic/h-sl-ft"] = h0 / FT_M
+        fdm["ic/phi-rad"] = 0.0
+        fdm["ic/theta-rad"] = 0.0
+        fdm["ic/psi-true-rad"] = self.initial_yaw_rad
+        for k in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec"):
+            fdm[k] = 0.0
+
+        w = dist.wind
+        fdm["atmosphere/wind-north-fps"] = w.mean_ned_m_s[0] / FT_M
+        fdm["atmosphere/wind-east-fps"] = w.mean_ned_m_s[1] / FT_M
+        fdm["atmosphere/wind-down-fps"] = w.mean_ned_m_s[2] / FT_M
+        fdm["atmosphere/turb-type"] = float(TURBULENCE_MODELS[w.turbulence])
+        if w.turbulence != "none":
+            fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = w.turbulence_windspeed_20ft_m_s / FT_M
+            fdm["atmosphere/turbulence/milspec/severity"] = float(w.turbulence_severity)
+
+        n = self.n_rotors
+        self._rotor_nodes = [self._node(f"external_reactions/rotor{i}/magnitude") for i in range(n)]
+        self._yaw_node = self._node("external_reactions/yaw/magnitude-lbsft")
+        self._fx, self._fy, self._fz = (self._node(f"external_reactions/dist_force/{c}") for c in "xyz")
+        self._fmag = self._node("external_reactions/dist_force/magnitude")
+        self._ml, self._mm, self._mn = (self._node(f"external_reactions/dist_moment/{c}") for c in "lmn")
+        self._mmag = self._node("external_reactions/dist_moment/magnitude-lbsft")
+        self._gust_nodes = [self._node(f"atmosphere/gust-{c}-fps") for c in ("north", "east", "down")]
+        self._payload_nodes = [self._node(f"inertia/pointmass-weight-lbs[{i}]") for i in range(len(dist.payloads))]
+        self._force_loc_nodes = [self._node(f"external_reactions/dist_force/location-{c}-in") for c in "xyz"]
+        rd = self._node
+        self._truth_nodes = [rd(s) for s in (
+            "position/lat-gc-rad", "position/long-gc-rad", "position/radius-to-vehicle-ft",
+            "position/h-sl-ft",
+            "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
+            "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
+            "forces/fbx-total-lbs", "forces/fby-total-lbs", "forces/fbz-total-lbs",
+            "inertia/mass-slugs", "inertia/ixx-slugs_ft2", "inertia/iyy-slugs_ft2", "inertia/izz-slugs_ft2",
+            "accelerations/gravity-ft_sec2",
+            "atmosphere/total-wind-north-fps", "atmosphere/total-wind-east-fps", "atmosphere/total-wind-down-fps",
+        )]
+        self._contacts_frd_m = (np.array(p.ground.positions_frd_m, dtype=float)
+                                if p.ground is not None else np.zeros((0, 3)))
+
+        # Disturbance bookkeeping: which parts change with time, and discrete events.
+        self._force_prof = dist.force_ned_N
+        self._moment_prof = dist.moment_frd_Nm
+        self._force_live = not self._force_prof.is_zero and not self._force_prof.is_constant_in_time
+        self._moment_live = not self._moment_prof.is_zero and not self._moment_prof.is_constant_in_time
+        self._gusts = dist.gusts
+        self._payload_state = [ev.kind == "drop" for ev in dist.payloads]
+        events = sorted({ev.time_s for ev in dist.payloads} | {e.start_s for e in dist.motor_efficiency})
+        self._event_times = [t for t in events if t > 0.0]
+        self._eff = self._efficiencies_at(0.0)
+        self._force_now = (0.0, 0.0, 0.0)
+        self._moment_now = (0.0, 0.0, 0.0)
+        self._fmag.set_double_value(1.0)
+        self._mmag.set_double_value(1.0)
+        self._apply_payloads(0.0)
+        self._apply_profiles(0.0)
+
+        # Motors: state at t = 0 and the input for the first step [0, dt].
+        om = self._omega_hover if not self.on_ground_at_start else 0.0
+        self._w_now = [om] * n       # rotor speeds at the current time
+        self._w_end = [om] * n       # rotor speeds at the end of the step already committed
+        self._cmd = [om] * n         # command driving the committed step
+        self._set_rotor_forces([om * om] * n)
+        self._k = 0
+        if not fdm.run_ic():
+            raise RuntimeError("JSBSim run_ic failed")
+
+    # ------------------------------------------------------------------ disturbances
+    def _efficiencies_at(self, t_s: float) -> list[float]:
+        eff = [1.0] * self.n_rotors
+        for e in self.disturbances.motor_efficiency:
+            if t_s >= e.start_s:
+                eff[e.motor_index] = e.factor
+        return eff
+
+    def _apply_payloads(self, t_s: float) -> None:
+        """Point-mass weights for the step starting at ``t_s``; keeps the disturbance force at the CG."""
+        dist = self.disturbances
+        m_tot = self.params.mass_kg
+        mr = np.zeros(3)
+        for i, ev in enumerate(dist.payloads):
+            attached = (t_s < ev.time_s) if ev.kind == "drop" else (t_s >= ev.time_s)
+            self._payload_state[i] = attached
+            m = ev.mass_kg if attached else 0.0
+            self._payload_nodes[i].set_double_value(m * GRAVITY_M_S2 / LBF_N)
+            m_tot += m
+            mr += m * np.asarray(frd_to_structural_m(ev.location_frd_m))
+        cg_struct_m = mr / m_tot
+        for node, v in zip(self._force_loc_nodes, cg_struct_m):
+            node.set_double_value(float(v) / _IN_M)
+
+    def _apply_profiles(self, t_s: float) -> None:
+        """Force, moment and gust inputs for the step starting at ``t_s``."""
+        fx, fy, fz = self._force_prof.value_at(t_s)
+        self._force_now = (fx, fy, fz)
+        self._fx.set_double_value(fx / LBF_N)
+        self._fy.set_double_value(fy / LBF_N)
+        self._fz.set_double_value(fz / LBF_N)
+        mx, my, mz = self._moment_prof.value_at(t_s)
+        self._moment_now = (mx, my, mz)
+        self._ml.set_double_value(mx / _NM_PER_LBFFT)
+        self._mm.set_double_value(my / _NM_PER_LBFFT)
+        self._mn.set_double_value(mz / _NM_PER_LBFFT)
+        self._apply_gusts(t_s)
+
+    def _apply_gusts(self, t_s: float) -> None:
+        gn = ge = gd = 0.0
+        for g in self._gusts:
+            a, b, c = g.value_at(t_s)
+            gn += a
+            ge += b
+            gd += c
+        self._gust_nodes[0].set_double_value(gn / FT_M)
+        self._gust_nodes[1].set_double_value(ge / FT_M)
+        self._gust_nodes[2].set_double_value(gd / FT_M)
+
+    def _set_rotor_forces(self, mean_w2: list[float]) -> None:
+        cT = self._cT_lbf
+        eff = self._eff
+        ys = self._yaw_sign
+        yaw = 0.0
+        for i, node in enumerate(self._rotor_nodes):
+            m2 = eff[i] * mean_w2[i]
+            node.set_double_value(cT * m2)
+            yaw += ys[i] * m2
+        self._yaw_node.set_double_value(self._cM_lbfft * yaw)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, motor_cmd: np.ndarray, n_steps: int = 1) -> None:
+        """Hold normalized motor commands for ``n_steps`` physics steps.
+
+        Args:
+            motor_cmd: commands in [0, 1], actuator order, (n_rotors,); command ``u`` asks
+                for rotor speed ``u * omega_max``.
+            n_steps: number of physics steps (>= 1).
+
+        Raises:
+            ValueError: wrong shape, NaN/Inf or a value outside [0, 1] (nothing is applied).
+            RuntimeError: not started.
+        """
+        if self._fdm is None:
+            raise RuntimeError("JSBSimQuad.step before start()")
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+        u = np.asarray(motor_cmd, dtype=float)
+        if u.shape != (self.n_rotors,):
+            raise ValueError(f"motor_cmd must have shape ({self.n_rotors},), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"motor_cmd contains NaN or Inf: {u.tolist()}")
+        if u.min() < 0.0 or u.max() > 1.0:
+            raise ValueError(f"motor_cmd outside [0, 1]: {u.tolist()}")
+        wc = (u * self._omega_max).tolist()
+        self._cmd = wc
+        run = self._fdm.run
+        up, down = self._up, self._down
+        ua, uk1, uk2 = up.a, up.k1, up.k2
+        da, dk1, dk2 = down.a, down.k1, down.k2
+        cT = self._cT_lbf
+        cM = self._cM_lbfft
+        ys = self._yaw_sign
+        nodes = self._rotor_nodes
+        yaw_node = self._yaw_node
+        dt = self._dt
+        n = self.n_rotors
+        rng = range(n)
+        for _ in range(int(n_steps)):
+            t_next = (self._k + 1) * dt
+            if self._event_times and t_next >= self._event_times[0] - 1e-12:
+                while self._event_times and t_next >= self._event_times[0] - 1e-12:
+                    self._event_times.pop(0)
+                self._eff = self._efficiencies_at(t_next + 1e-12)
+                self._apply_payloads(t_next + 1e-12)
+            eff = self._eff
+            w0 = self._w_end
+            w1 = [0.0] * n
+            yaw = 0.0
+            for i in rng:
+                c = wc[i]
+                d = w0[i] - c
+                if d < 0.0:
+                    w1[i] = c + d * ua
+                    m2 = c * c + 2.0 * c * d * uk1 + d * d * uk2
+                else:
+                    w1[i] = c + d * da
+                    m2 = c * c + 2.0 * c * d * dk1 + d * d * dk2
+                m2 *= eff[i]
+                nodes[i].set_double_value(cT * m2)
+                yaw += ys[i] * m2
+            yaw_node.set_double_value(cM * yaw)
+            if self._force_live or self._moment_live:
+                self._apply_profiles(t_next)
+            elif self._gusts:
+                self._apply_gusts(t_next)
+            run()
+            self._k += 1
+            self._w_now = w0
+            self._w_end = w1
+
+    # ------------------------------------------------------------------ truth
+    def truth(self) -> VehicleTruth:
+        """The true state now (see :class:`VehicleTruth`), SI NED/FRD."""
+        if self._fdm is None:
+            raise RuntimeError("JSBSimQuad.truth before start()")
+        v = [n.get_double_value() for n in self._truth_nodes]
+        lat, lon, r_ft, h_ft = v[0], v[1], v[2], v[3]
+        r_m = r_ft * FT_M
+        x0 = self.initial_position_ned_m
+        x = np.array([x0[0] + lat * r_m, x0[1] + lon * r_m * math.cos(lat), -h_ft * FT_M])
+        vel = np.array(v[4:7]) * FT_M
+        Om = np.array(v[7:10])
+        Tl2b = np.asarray(self._fdm.get_propagate().get_Tl2b(), dtype=float)
+        R = Tl2b.T.copy()
+        mass_kg = v[13] * SLUG_KG
+        f_sp = np.array(v[10:13]) * LBF_N / mass_kg
+        g = v[17] * FT_M
+        acc = R @ f_sp + np.array([0.0, 0.0, g])
+        J = np.array(v[14:17]) * _SLUGFT2_KGM2
+        wind = np.array(v[18:21]) * FT_M
+        # Weight on the gear: any contact point at or below the ground plane (down >= 0).
+        wow = bool(self._contacts_frd_m.size) and bool(np.any(x[2] + self._contacts_frd_m @ R[2] > -1e-6))
+        return VehicleTruth(
+            t_s=self.t_s,
+            x_ned_m=x,
+            v_ned_m_s=vel,
+            R=R,
+            q_wxyz=np.asarray(R_to_quat(R), dtype=float),
+            Omega_frd_rad_s=Om,
+            specific_force_frd_m_s2=f_sp,
+            accel_ned_m_s2=acc,
+            omega_rotor_rad_s=np.array(self._w_now, dtype=float),
+            force_dist_ned_N=np.array(self._force_now, dtype=float),
+            moment_dist_frd_Nm=np.array(self._moment_now, dtype=float),
+            wind_ned_m_s=wind,
+            mass_kg=float(mass_kg),
+            inertia_diag_kg_m2=J,
+            on_ground=bool(wow),
+        )
