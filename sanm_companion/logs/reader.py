@@ -127,6 +127,8 @@ class Record:
         src_system, src_component: MAVLink source ids of the packet.
         msg_id: MAVLink message id.
         msg: the decoded pymavlink message, or ``None`` for an unknown id.
+        t_rel_s: time since the first record on the logger's clock, s, with accepted
+            clock jumps removed (set by :func:`read_tlog`).
     """
 
     t_log_us: int
@@ -135,6 +137,7 @@ class Record:
     src_component: int
     msg_id: int
     msg: object | None
+    t_rel_s: float = 0.0
 
     @property
     def type(self) -> str:
@@ -397,10 +400,11 @@ def si_fields(rec: Record) -> dict[str, object]:
     ``time_boot_ms`` -> ``time_boot_s``, ``time_usec`` -> ``time_s``); fields pymavlink
     gives no unit keep their name. The SANM and TRUTH arrays are expanded to the named
     fields of :mod:`sanm_companion.mavlink.layout` (already SI, names carry the unit).
-    Every row also has ``t_log_s`` (tlog stamp, s), ``src_system``, ``src_component``.
+    Every row also has ``t_log_s`` (tlog stamp, s), ``t_rel_s`` (s since the first
+    record, clock jumps removed), ``src_system``, ``src_component``.
     """
     out: dict[str, object] = {
-        "t_log_s": rec.t_log_us * 1e-6, "src_system": rec.src_system,
+        "t_log_s": rec.t_log_us * 1e-6, "t_rel_s": rec.t_rel_s, "src_system": rec.src_system,
         "src_component": rec.src_component,
     }
     msg = rec.msg
@@ -530,7 +534,19 @@ def read_tlog(path: str | os.PathLike) -> Tlog:
         raise NotATlogError(
             f"{path}: not a tlog: only {rep.bytes_read} of {rep.bytes_total} bytes form "
             f"timestamped MAVLink records ({len(records)} records)")
+    _set_relative_times(records, rep)
     return Tlog(path, records, rep)
+
+
+def _set_relative_times(records: list[Record], rep: ReadReport) -> None:
+    """``t_rel_s`` = logger time since the first record, accepted clock jumps removed."""
+    jumps = {off for off, _ in rep.clock_jumps}
+    t_rel, prev = 0.0, records[0].t_log_us
+    for r in records:
+        if r.offset not in jumps:
+            t_rel += (r.t_log_us - prev) * 1e-6
+        r.t_rel_s = t_rel
+        prev = r.t_log_us
 
 
 def iter_rows(tlog: Tlog, patterns: Sequence[str] | None = None,

@@ -20,8 +20,8 @@ STATE_HZ = 100.0
 DURATION_S = 15.0
 GAP = (7.0, 7.1)                       # ODOMETRY missing for t in [7.0, 7.1)
 MISSING_EVERY = 50                     # every 50th state gets no setpoint
-LATE_EVERY = 37                        # every 37th state gets its setpoint 6 ms late
-LATE_DELAY_S = 0.006
+LATE_EVERY = 37                        # every 37th state gets its setpoint after the next state
+LATE_DELAY_S = 0.015
 MODES = [  # (t_s, armed, main, sub) of the vehicle's heartbeat
     (0.0, False, 3, 0), (2.0, True, 3, 0), (3.0, True, 6, 0), (12.0, True, 4, 6), (14.0, False, 4, 6),
 ]
@@ -125,8 +125,17 @@ def write_flight(path, seed: int = 7) -> Flight:
 
     next_hb, next_truth, si = 0.0, 0.0, 0
     texts = list(STATUSTEXTS)
+    pending: list[tuple[float, list]] = []   # late setpoints: (t_write_s, [(msg, sysid, compid)])
+
+    def flush(upto_s):
+        while pending and pending[0][0] <= upto_s:
+            ts, msgs = pending.pop(0)
+            for m, s_, c_ in msgs:
+                w.send(ts, m, s_, c_)
+
     for k in range(n):
         tk = t[k]
+        flush(tk)
         while next_hb <= tk:
             _, armed, main, sub = mode_at(next_hb)
             w.send(next_hb, mavlink2.MAVLink_heartbeat_message(
@@ -155,10 +164,9 @@ def write_flight(path, seed: int = 7) -> Flight:
             next_truth += 0.1
         if has_sp[k]:
             ts = tk + (LATE_DELAY_S if late[k] else 0.0005)
-            w.send(ts, mavlink2.MAVLink_set_actuator_control_target_message(
-                tu, 0, 1, 1, list(motor[k]) + [0.0] * 4), 1, 191)
+            sp = mavlink2.MAVLink_set_actuator_control_target_message(tu, 0, 1, 1, list(motor[k]) + [0.0] * 4)
             n_sp += 1
-            w.send(ts, mavlink2.MAVLink_debug_float_array_message(tu, b"SANM", 1, layout.pack(1, {
+            sanm = mavlink2.MAVLink_debug_float_array_message(tu, b"SANM", 1, layout.pack(1, {
                 "t_s": tk, "x_d_ned_m": x_d[k], "v_d_ned_m_s": [0, 0, 0], "e_x_m": e_x[k],
                 "e_v_m_s": [0, 0, 0], "e_R": [psi[k], 0, 0], "e_Omega_rad_s": [0, 0, 0],
                 "m_bar_kg": m_bar[k], "J_bar_kg_m2": J_bar[k], "phi_x_bar_m_s2": [0.06, 0, 0],
@@ -166,7 +174,13 @@ def write_flight(path, seed: int = 7) -> Flight:
                 "M_d_frd_Nm": [0, 0, 0], "f_d_N": 15.0, "f_achieved_N": 15.0,
                 "M_achieved_frd_Nm": [0, 0, 0], "motor_cmd": motor[k],
                 "saturated": float(sat[k]), "controller": 2.0,
-                "phase": float(layout.PHASE_CODES[phase[k]]), "dt_s": 0.01, "psi_R": psi[k]})), 1, 191)
+                "phase": float(layout.PHASE_CODES[phase[k]]), "dt_s": 0.01, "psi_R": psi[k]}))
+            if late[k]:
+                pending.append((ts, [(sp, 1, 191), (sanm, 1, 191)]))
+            else:
+                w.send(ts, sp, 1, 191)
+                w.send(ts, sanm, 1, 191)
+    flush(float("inf"))
     w.close()
     # truth follows what was actually written (setpoints/SANM only where a setpoint was sent)
     return Flight(path=str(path), t_state_s=t, x_ned_m=x, x_d_ned_m=x_d, e_x_m=e_x, psi_R=psi,

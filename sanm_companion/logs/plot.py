@@ -1,0 +1,182 @@
+"""One-page flight figure from a tlog (``sanm-companion log plot FILE -o OUT.png``).
+
+Panels (titles are stable; tests look for them):
+
+1. ``Path, top view``: flown north/east (vehicle's ODOMETRY, else LOCAL_POSITION_NED)
+   against the reference ``x_d`` from the SANM array; east to the right, north up.
+2. ``Altitude``: ``-z`` flown and referenced, m, against time.
+3. ``Position error |e_x|``, m (SANM array).
+4. ``Attitude error``: angle of ``R_c^T R``, deg, from ``psi_R`` (SANM array).
+5. ``Mass estimate m_bar``, kg, per NED axis, with the true mass (TRUTH) dashed.
+6. ``Inertia estimate J_bar``, kg m^2, per FRD axis, with the true inertia dashed.
+7. ``Disturbance estimates``: ``phi_x_bar`` (m/s^2, NED) and ``phi_R_bar`` (rad/s^2, FRD).
+8. ``Motor commands``: the SET_ACTUATOR_CONTROL_TARGET controls the companion sent
+   (normalized [0, 1]), else the SANM array's ``motor_cmd``.
+
+Time is ``t_rel_s`` (logger clock since the first record) on every axis; mode and
+arm changes from the vehicle's HEARTBEAT are marked on every time axis. A panel
+whose data the log does not hold says so instead of being blank.
+
+Rendering uses matplotlib's ``Figure`` with the Agg canvas directly: no pyplot, no
+global backend switch, nothing happens at import time.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from sanm_companion.logs.reader import Tlog
+from sanm_companion.logs.summary import (SANM_KEY, TRUTH_KEY, attitude_angle_from_psi_rad,
+                                         summarize)
+
+__all__ = ["plot_flight", "PANEL_TITLES"]
+
+PANEL_TITLES = (
+    "Path, top view", "Altitude", "Position error |e_x|", "Attitude error",
+    "Mass estimate m_bar", "Inertia estimate J_bar", "Disturbance estimates", "Motor commands",
+)
+
+
+def _none(ax, text):
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9,
+            color="0.4", wrap=True)
+
+
+def _marks(ax, modes, label: bool):
+    for i, m in enumerate(modes):
+        ax.axvline(m["t_rel_s"], color="0.55", lw=0.8, ls=":")
+        if label:
+            ax.text(m["t_rel_s"], 1.0, f" {m['mode']}{'' if m['armed'] else ' (disarmed)'}",
+                    transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="left",
+                    fontsize=7, color="0.3")
+
+
+def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
+                dpi: int = 110):
+    """Render the flight figure to ``out`` (format from the suffix, e.g. .png/.pdf/.svg).
+
+    Args:
+        tlog: a read log.
+        out: output path; parent folders are created.
+        summary: a :func:`summarize` result to reuse (computed if None).
+
+    Returns:
+        the matplotlib ``Figure`` (already saved), for callers that inspect it.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    s = summary or summarize(tlog)
+    veh = tuple(s["vehicle"]) if s["vehicle"] else (None, None)
+    comp = tuple(s["companion"]) if s["companion"] else (None, None)
+    modes = s["modes"]
+    sanm = tlog.table(SANM_KEY, *comp)
+    truth = tlog.table(TRUTH_KEY)
+    st = s["state_stream"]
+    pos = tlog.table(st["type"], *st["source"]) if st.get("available") else None
+
+    fig = Figure(figsize=(14, 15), layout="constrained")
+    FigureCanvasAgg(fig)
+    axs = fig.subplots(4, 2)
+    ax_top, ax_alt, ax_ex, ax_att, ax_m, ax_J, ax_phi, ax_mot = axs.ravel()
+    for ax, title in zip(axs.ravel(), PANEL_TITLES):
+        ax.set_title(title, fontsize=10, loc="left")
+        ax.grid(True, lw=0.4, alpha=0.5)
+    has_sanm = len(sanm) > 0
+    no_sanm = "no SANM array (DEBUG_FLOAT_ARRAY 'SANM') in this log"
+
+    # 1, 2: path and altitude
+    if pos is not None and len(pos):
+        ax_top.plot(pos["y_m"], pos["x_m"], lw=1.2, label="flown")
+        ax_alt.plot(pos["t_rel_s"], -pos["z_m"], lw=1.2, label="flown")
+    else:
+        gp = tlog.table("GLOBAL_POSITION_INT", *veh)
+        if len(gp):
+            ax_alt.plot(gp["t_rel_s"], gp["relative_alt_m"], lw=1.2, label="flown (relative_alt)")
+        _none(ax_top, "no local position (ODOMETRY / LOCAL_POSITION_NED) in this log")
+    if has_sanm:
+        xd = sanm["x_d_ned_m"]
+        ax_top.plot(xd[:, 1], xd[:, 0], "--", lw=1.0, label="reference x_d")
+        ax_alt.plot(sanm["t_rel_s"], -xd[:, 2], "--", lw=1.0, label="reference")
+    ax_top.set_xlabel("east, m")
+    ax_top.set_ylabel("north, m")
+    ax_top.set_aspect("equal", adjustable="datalim")
+    ax_alt.set_ylabel("altitude -z, m")
+    for ax in (ax_top, ax_alt):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+
+    # 3, 4: errors
+    if has_sanm:
+        t = sanm["t_rel_s"]
+        ax_ex.plot(t, np.linalg.norm(sanm["e_x_m"], axis=1), lw=1.0)
+        ax_att.plot(t, np.degrees(attitude_angle_from_psi_rad(sanm["psi_R"])), lw=1.0)
+    else:
+        _none(ax_ex, no_sanm)
+        _none(ax_att, no_sanm)
+    ax_ex.set_ylabel("|e_x|, m")
+    ax_att.set_ylabel("angle of R_c^T R, deg")
+
+    # 5-7: estimates
+    if has_sanm:
+        t = sanm["t_rel_s"]
+        for j, a in enumerate("NED"):
+            ax_m.plot(t, sanm["m_bar_kg"][:, j], lw=1.0, label=f"m_bar {a}")
+        for j, a in enumerate("FRD"):
+            ax_J.plot(t, sanm["J_bar_kg_m2"][:, j], lw=1.0, label=f"J_bar {a}")
+        for j, a in enumerate("NED"):
+            ax_phi.plot(t, sanm["phi_x_bar_m_s2"][:, j], color=f"C{j}", lw=1.0, label=f"phi_x {a}, m/s^2")
+        for j, a in enumerate("FRD"):
+            ax_phi.plot(t, sanm["phi_R_bar_rad_s2"][:, j], "--", color=f"C{j}", lw=1.0,
+                        label=f"phi_R {a}, rad/s^2")
+        if len(truth):
+            ax_m.plot(truth["t_rel_s"], truth["mass_kg"], "k--", lw=1.0, label="true mass")
+            for j in range(3):
+                ax_J.plot(truth["t_rel_s"], truth["inertia_diag_kg_m2"][:, j], "--", color=f"C{j}",
+                          lw=0.8, label="true J" if j == 0 else None)
+        for ax in (ax_m, ax_J, ax_phi):
+            ax.legend(fontsize=7, ncol=2)
+    else:
+        for ax in (ax_m, ax_J, ax_phi):
+            _none(ax, no_sanm)
+    ax_m.set_ylabel("kg")
+    ax_J.set_ylabel("kg m^2")
+    ax_phi.set_ylabel("m/s^2 (solid), rad/s^2 (dashed)")
+
+    # 8: motors
+    sp = tlog.table("SET_ACTUATOR_CONTROL_TARGET", *comp)
+    if len(sp):
+        u = sp["controls"]
+        used = [i for i in range(u.shape[1]) if np.any(u[:, i] != 0)] or list(range(4))
+        for i in used:
+            ax_mot.plot(sp["t_rel_s"], u[:, i], lw=0.8, label=f"motor {i + 1}")
+        ax_mot.legend(fontsize=7, ncol=4)
+    elif has_sanm:
+        for i in range(sanm["motor_cmd"].shape[1]):
+            ax_mot.plot(sanm["t_rel_s"], sanm["motor_cmd"][:, i], lw=0.8, label=f"motor {i + 1}")
+        ax_mot.legend(fontsize=7, ncol=4)
+    else:
+        _none(ax_mot, "no motor commands (SET_ACTUATOR_CONTROL_TARGET or SANM) in this log")
+    ax_mot.set_ylabel("normalized command")
+
+    time_axes = (ax_alt, ax_ex, ax_att, ax_m, ax_J, ax_phi, ax_mot)
+    for ax in time_axes:
+        _marks(ax, modes, label=ax in (ax_alt, ax_mot))
+        ax.set_xlabel("t_rel, s")
+
+    tr = s["tracking"]
+    head = f"{os.path.basename(tlog.path)}: {s['duration_s']:.1f} s"
+    if tr.get("available"):
+        o = tr["overall"]
+        head += (f", {', '.join(tr['controller'])}, position RMSE {o['rmse_pos_m']:.3f} m, "
+                 f"max {o['max_pos_err_m']:.3f} m")
+    if s["read"]["damaged"]:
+        head += f"  [damaged log: {s['read']['bytes_skipped']} bytes skipped]"
+    fig.suptitle(head, fontsize=11)
+    out = os.fspath(out)
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    return fig
