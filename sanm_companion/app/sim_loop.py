@@ -1,0 +1,331 @@
+"""The in-process closed loop: a scenario's JSBSim vehicle flown by one controller, no MAVLink.
+
+``run_scenario`` is what ``sanm-companion sim``, the tests and the evaluation suite fly:
+
+* the vehicle integrates at ``physics_rate_hz``; the controller runs every
+  ``physics_rate_hz / control_rate_hz`` physics steps on the TRUE state
+  (``VehicleTruth.as_state()``), so dt is measured from the vehicle's timestamps;
+* each command reaches the rotors ``actuator_delay_s`` later (rounded to whole physics
+  steps), on top of the vehicle's own input latency; until the first delayed command
+  arrives the rotors get the first command;
+* the vehicle starts at rest in the air at the scenario's initial position and heading
+  (``on_ground=False``): there is no take-off phase in-process;
+* a run stops early as diverged when ``|e_x|`` exceeds ``diverge_pos_err_m``, or the
+  state or the controller's input turns non-finite;
+* metrics (``sanm_companion.metrics``) cover the control samples after ``settle_s``.
+
+Deterministic given the scenario (its seed drives every random process). With
+``log_path`` the run is written as a tlog stamped with simulation time, in the
+daemon's layout (``sanm_companion.app.sim_telemetry``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sanm_companion.metrics import TrackingMetrics, attitude_angle_rad, tracking_metrics
+
+__all__ = ["SimResult", "run_scenario", "DIVERGE_POS_ERR_M"]
+
+DIVERGE_POS_ERR_M = 5.0
+"""Default position error norm, m, beyond which a run counts as diverged and stops."""
+
+ATTITUDE_LOG_RATE_HZ = 50.0
+HEARTBEAT_LOG_RATE_HZ = 1.0
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Outcome of one closed-loop run.
+
+    Attributes:
+        scenario: scenario name.
+        controller: controller name.
+        rmse_pos_m, max_pos_err_m: position error RMS and maximum after settle, m.
+        rmse_pos_axis_m: per-axis position RMS error, NED, m, (3,).
+        rmse_att_deg, max_att_deg: attitude error (angle of R_c^T R) RMS and maximum, deg.
+        saturation_frac: share of control steps with a clipped rotor.
+        diverged: True if the run stopped early (see ``diverged_reason``).
+        diverged_reason: "" or why the run stopped.
+        sim_time_s: simulated time flown, s.
+        wall_time_s: wall time of the loop (setup excluded), s.
+        realtime_factor: ``sim_time_s / wall_time_s``.
+        control_steps: controller steps run.
+        physics_steps: physics steps run.
+        settle_s: time excluded from the metrics, s.
+        metrics: the full :class:`TrackingMetrics` after settle.
+        estimates: final controller estimates (``ctrl.estimates``): ``m_bar_kg`` (3,),
+            ``J_bar_kg_m2`` (3,), ``phi_x_bar_m_s2`` (3,), ``phi_R_bar_rad_s2`` (3,), as lists.
+        truth: the true values they estimate at the end: ``mass_kg``, ``inertia_diag_kg_m2``
+            (3,), ``phi_x_m_s2`` (external force / true mass, NED, wind drag not included),
+            ``phi_R_rad_s2`` (external moment / true inertia, FRD; with J unknown plus the
+            gyroscopic term ``-J^-1 (Omega x J Omega)``), as lists.
+        log_path: tlog written, or None.
+        log_counts: messages written per type (empty without a log).
+    """
+
+    scenario: str
+    controller: str
+    rmse_pos_m: float
+    max_pos_err_m: float
+    rmse_pos_axis_m: tuple[float, float, float]
+    rmse_att_deg: float
+    max_att_deg: float
+    saturation_frac: float
+    diverged: bool
+    diverged_reason: str
+    sim_time_s: float
+    wall_time_s: float
+    realtime_factor: float
+    control_steps: int
+    physics_steps: int
+    settle_s: float
+    metrics: TrackingMetrics
+    estimates: dict[str, list[float]]
+    truth: dict[str, Any]
+    log_path: str | None = None
+    log_counts: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """JSON-ready dict (NaN and infinity become None)."""
+        d = {
+            "scenario": self.scenario, "controller": self.controller,
+            "rmse_pos_m": self.rmse_pos_m, "max_pos_err_m": self.max_pos_err_m,
+            "rmse_pos_axis_m": list(self.rmse_pos_axis_m),
+            "rmse_att_deg": self.rmse_att_deg, "max_att_deg": self.max_att_deg,
+            "saturation_frac": self.saturation_frac, "diverged": self.diverged,
+            "diverged_reason": self.diverged_reason, "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s, "realtime_factor": self.realtime_factor,
+            "control_steps": self.control_steps, "physics_steps": self.physics_steps,
+            "settle_s": self.settle_s, "estimates": self.estimates, "truth": self.truth,
+            "log_path": self.log_path, "log_counts": dict(self.log_counts),
+        }
+        return _json_safe(d)
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def run_scenario(scenario, controller_name: str | None = None, log_path: str | os.PathLike | None = None,
+                 *, controller_config=None, diverge_pos_err_m: float = DIVERGE_POS_ERR_M,
+                 duration_s: float | None = None) -> SimResult:
+    """Fly ``scenario`` with one controller in one process.
+
+    Args:
+        scenario: a ``sim_bridge.scenario.Scenario``.
+        controller_name: ``"sanm"``, ``"geometric"`` or ``"geometric-integral"``; default the
+            scenario's ``[controller].name``.
+        log_path: write the run as a tlog there (simulation-time stamps).
+        controller_config: settings to use instead of the scenario's gains file (ablations).
+        diverge_pos_err_m: stop as diverged beyond this position error norm, m.
+        duration_s: fly this long instead of the scenario's ``duration_s``, s.
+
+    Returns:
+        :class:`SimResult`.
+    """
+    from sanm_companion.core.controller import make_controller
+    from sanm_companion.core.errors import ControlInputError
+    from sanm_companion.mavlink.layout import CONTROLLER_CODES, PHASE_CODES
+    from sim_bridge.vehicle import JSBSimQuad
+
+    name = controller_name or scenario.controller_name
+    if name not in CONTROLLER_CODES:
+        raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLER_CODES)})")
+    cfg = controller_config if controller_config is not None else scenario.controller_config
+    ctrl = make_controller(name, cfg, scenario.nominal, J_known=scenario.J_known)
+    st = ctrl.initial_state()
+    traj = scenario.trajectory
+    duration = float(scenario.duration_s if duration_s is None else duration_s)
+
+    n_sub = scenario.physics_steps_per_control
+    delay_steps = scenario.actuator_delay_steps
+    n_ctrl = int(math.floor(duration * scenario.control_rate_hz + 1e-9)) + 1
+    n_rot = len(scenario.vehicle.rotors)
+
+    t_log = np.full(n_ctrl, np.nan)
+    e_log = np.full((n_ctrl, 3), np.nan)
+    R_log = np.tile(np.eye(3), (n_ctrl, 1, 1))
+    Rc_log = np.tile(np.eye(3), (n_ctrl, 1, 1))
+    sat_log = np.zeros(n_ctrl, dtype=bool)
+
+    log = _TlogSink(log_path, name, scenario, n_rot) if log_path is not None else None
+    vehicle = JSBSimQuad(scenario.vehicle, scenario.disturbances,
+                         physics_rate_hz=scenario.physics_rate_hz, seed=scenario.seed,
+                         initial_position_ned_m=scenario.initial_position_ned_m,
+                         initial_yaw_rad=scenario.initial_yaw_rad, on_ground=False)
+    diverged_reason = ""
+    k = 0
+    i_phys = 0
+    truth = None
+    try:
+        vehicle.start()
+        if log is not None:
+            log.open()
+        pending: deque = deque()
+        current = None
+        wall0 = time.perf_counter()
+        while k < n_ctrl:
+            truth = vehicle.truth()
+            meas = truth.as_state()
+            ref = traj.sample(meas.t_s)
+            try:  # the controller refuses a non-finite state (and dt <= 0)
+                st, out = ctrl.step(st, meas, ref)
+            except ControlInputError as exc:
+                diverged_reason = f"controller refused its input at t = {meas.t_s:.3f} s: {exc}"
+                break
+            e_x = out.e_x_m
+            t_log[k] = meas.t_s
+            e_log[k] = e_x
+            R_log[k] = meas.R
+            Rc_log[k] = out.R_c
+            sat_log[k] = out.saturated
+            if log is not None:
+                log.step(k, truth, meas, ref, out, ctrl.estimates(st), st, PHASE_CODES["sim"])
+            k += 1
+            e_norm = math.sqrt(float(e_x @ e_x))
+            if not e_norm <= diverge_pos_err_m:
+                diverged_reason = (f"position error {e_norm:.3g} m exceeded {diverge_pos_err_m:g} m "
+                                   f"at t = {meas.t_s:.3f} s")
+                break
+            if k >= n_ctrl:
+                break
+            cmd = out.motor_cmd
+            if delay_steps == 0:
+                vehicle.step(cmd, n_sub)
+                i_phys += n_sub
+                continue
+            pending.append((i_phys + delay_steps, cmd))
+            if current is None:
+                current = cmd
+            end = i_phys + n_sub
+            while i_phys < end:
+                while pending and pending[0][0] <= i_phys:
+                    current = pending.popleft()[1]
+                nxt = pending[0][0] if pending else end
+                n = min(end, max(nxt, i_phys + 1)) - i_phys
+                vehicle.step(current, n)
+                i_phys += n
+        wall = time.perf_counter() - wall0
+        final_truth = truth
+    finally:
+        vehicle.close()
+        if log is not None:
+            log.close()
+
+    metrics_t = t_log[:k]
+    att = attitude_angle_rad(R_log[:k], Rc_log[:k])
+    m = tracking_metrics(metrics_t, e_log[:k], att, sat_log[:k], t_from_s=scenario.settle_s)
+    sim_time = float(metrics_t[-1]) if k else 0.0
+    est = {key: np.atleast_1d(np.asarray(v, dtype=float)).tolist()
+           for key, v in ctrl.estimates(st).items()}
+    true = _truth_values(final_truth, scenario.J_known) if final_truth is not None else {}
+    return SimResult(
+        scenario=scenario.name, controller=name,
+        rmse_pos_m=m.rmse_pos_m, max_pos_err_m=m.max_pos_err_m, rmse_pos_axis_m=m.rmse_pos_axis_m,
+        rmse_att_deg=m.rmse_att_deg, max_att_deg=m.max_att_deg, saturation_frac=m.saturation_frac,
+        diverged=bool(diverged_reason), diverged_reason=diverged_reason,
+        sim_time_s=sim_time, wall_time_s=wall,
+        realtime_factor=sim_time / wall if wall > 0 else math.inf,
+        control_steps=k, physics_steps=i_phys, settle_s=scenario.settle_s, metrics=m,
+        estimates=est, truth=true,
+        log_path=None if log is None else log.path,
+        log_counts={} if log is None else dict(log.counts),
+    )
+
+
+def _truth_values(truth, J_known: bool) -> dict[str, Any]:
+    """The quantities the SANM estimates approximate, from the vehicle's truth."""
+    m = float(truth.mass_kg)
+    J = np.asarray(truth.inertia_diag_kg_m2, dtype=float)
+    W = np.asarray(truth.Omega_frd_rad_s, dtype=float)
+    phi_x = np.asarray(truth.force_dist_ned_N, dtype=float) / m
+    phi_R = np.asarray(truth.moment_dist_frd_Nm, dtype=float) / J
+    if not J_known:
+        phi_R = phi_R - np.cross(W, J * W) / J
+    return {"mass_kg": m, "inertia_diag_kg_m2": J.tolist(), "phi_x_m_s2": phi_x.tolist(),
+            "phi_R_rad_s2": phi_R.tolist()}
+
+
+class _TlogSink:
+    """Writes one run as a tlog in the daemon's layout (simulation-time stamps)."""
+
+    def __init__(self, path, controller: str, scenario, n_rotors: int):
+        from sanm_companion.app.sim_telemetry import TelemetryPacker, t_us
+        from sanm_companion.mavlink.layout import CONTROLLER_CODES
+        from sanm_companion.mavlink.tlog_writer import TlogWriter
+
+        self.path = os.fspath(path)
+        self.writer = TlogWriter(self.path)
+        self.packer = TelemetryPacker()
+        self.t_us = t_us
+        self.code = float(CONTROLLER_CODES[controller])
+        self.n_rotors = n_rotors
+        rate = scenario.control_rate_hz
+        self.att_every = max(1, int(round(rate / ATTITUDE_LOG_RATE_HZ)))
+        self.hb_every = max(1, int(round(rate / HEARTBEAT_LOG_RATE_HZ)))
+        self.counts: dict[str, int] = {}
+        self._t_prev = None
+
+    def open(self):
+        self.writer.open()
+
+    def _w(self, kind: str, packet: bytes, stamp: int) -> None:
+        self.writer.write(packet, stamp)
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+
+    def step(self, k: int, truth, meas, ref, out, est, st, phase: int) -> None:
+        p = self.packer
+        stamp = self.t_us(meas.t_s)
+        if k % self.hb_every == 0:
+            self._w("HEARTBEAT", p.vehicle_heartbeat(), stamp)
+            self._w("HEARTBEAT", p.companion_heartbeat(), stamp)
+        self._w("ODOMETRY", p.odometry(meas.t_s, meas.x_ned_m, meas.v_ned_m_s, meas.R,
+                                       meas.Omega_frd_rad_s), stamp)
+        if k % self.att_every == 0:
+            self._w("ATTITUDE_QUATERNION", p.attitude_quaternion(meas.t_s, meas.R,
+                                                                 meas.Omega_frd_rad_s), stamp)
+        self._w("TRUTH", p.truth(meas.t_s, {
+            "t_s": meas.t_s, "mass_kg": truth.mass_kg,
+            "inertia_diag_kg_m2": truth.inertia_diag_kg_m2,
+            "force_dist_ned_N": truth.force_dist_ned_N,
+            "moment_dist_frd_Nm": truth.moment_dist_frd_Nm,
+            "x_ned_m": truth.x_ned_m, "v_ned_m_s": truth.v_ned_m_s,
+            "wind_ned_m_s": truth.wind_ned_m_s,
+        }), stamp)
+        self._w("SET_ACTUATOR_CONTROL_TARGET", p.actuator_controls(meas.t_s, out.motor_cmd), stamp)
+        from sanm_companion.core.so3 import psi_R
+
+        dt = math.nan if self._t_prev is None else meas.t_s - self._t_prev
+        self._t_prev = meas.t_s
+        values = {
+            "t_s": meas.t_s, "x_d_ned_m": ref.x_ned_m, "v_d_ned_m_s": ref.v_ned_m_s,
+            "e_x_m": out.e_x_m, "e_v_m_s": out.e_v_m_s, "e_R": out.e_R,
+            "e_Omega_rad_s": out.e_Omega_rad_s,
+            "m_bar_kg": est["m_bar_kg"], "J_bar_kg_m2": est["J_bar_kg_m2"],
+            "phi_x_bar_m_s2": est["phi_x_bar_m_s2"], "phi_R_bar_rad_s2": est["phi_R_bar_rad_s2"],
+            "F_d_ned_N": out.F_d_ned_N, "M_d_frd_Nm": out.M_d_frd_Nm, "f_d_N": out.f_d_N,
+            "f_achieved_N": out.f_achieved_N, "M_achieved_frd_Nm": out.M_achieved_frd_Nm,
+            "saturated": 1.0 if out.saturated else 0.0, "controller": self.code,
+            "phase": float(phase), "dt_s": dt, "psi_R": psi_R(meas.R, out.R_c),
+        }
+        if self.n_rotors == 4:
+            values["motor_cmd"] = out.motor_cmd
+        self._w("SANM", p.sanm(meas.t_s, values), stamp)
+
+    def close(self):
+        self.writer.close()
