@@ -37,8 +37,10 @@ Vec3 = tuple[float, float, float]
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 PROFILE_KINDS = ("constant", "step", "ramp", "sine", "sines")
-TURBULENCE_MODELS = {"none": 0, "milspec": 3, "tustin": 4}
-"""Turbulence model name -> JSBSim ``atmosphere/turb-type`` (3, 4: Dryden forms)."""
+TURBULENCE_MODELS = {"none": 0, "dryden": 3}
+"""Turbulence model name -> JSBSim ``atmosphere/turb-type``. 3 is the MIL-F-8785C Dryden
+model (``ttMilspec``). JSBSim 1.3's type 4 (``ttTustin``) produced NaN states on this
+vehicle and type 1 does nothing, so neither is offered."""
 
 _MAX_FORCE_N = 1.0e4
 _MAX_MOMENT_NM = 1.0e3
@@ -139,7 +141,8 @@ class WindSpec:
 
     Attributes:
         mean_ned_m_s: steady wind velocity (air moving towards), NED, m/s, (3,).
-        turbulence: ``"none"``, ``"milspec"`` or ``"tustin"`` (JSBSim Dryden forms, turb-type 3/4).
+        turbulence: ``"none"`` or ``"dryden"`` (JSBSim MIL-F-8785C Dryden, turb-type 3), seeded
+            by the vehicle's seed.
         turbulence_windspeed_20ft_m_s: MIL-F-8785C wind speed at 20 ft AGL, m/s (sets the
             low-altitude turbulence intensity).
         turbulence_severity: MIL-F-8785C probability-of-exceedance index 1..7 (high altitude).

@@ -28,7 +28,6 @@ from typing import Sequence
 import numpy as np
 
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
-from sanm_companion.core.so3 import R_to_quat
 from sim_bridge.vehicle.disturbances import TURBULENCE_MODELS, DisturbanceSpec
 from sim_bridge.vehicle.motors import lag_coefficients
 from sim_bridge.vehicle.truth import VehicleTruth
@@ -233,13 +232,15 @@ class JSBSimQuad:
         fdm["ic/phi-rad"] = 0.0
         fdm["ic/theta-rad"] = 0.0
         fdm["ic/psi-true-rad"] = self.initial_yaw_rad
+        # run_ic() resets the atmosphere's wind from the IC, so the horizontal steady wind
+        # goes in through the IC (magnitude and the direction it blows towards); the IC
+        # velocities below are then relative to the ground (at rest).
+        w = dist.wind
+        wn, we, wd = w.mean_ned_m_s
+        fdm["ic/vw-mag-fps"] = math.hypot(wn, we) / FT_M
+        fdm["ic/vw-dir-deg"] = math.degrees(math.atan2(we, wn))
         for k in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec"):
             fdm[k] = 0.0
-
-        w = dist.wind
-        fdm["atmosphere/wind-north-fps"] = w.mean_ned_m_s[0] / FT_M
-        fdm["atmosphere/wind-east-fps"] = w.mean_ned_m_s[1] / FT_M
-        fdm["atmosphere/wind-down-fps"] = w.mean_ned_m_s[2] / FT_M
         fdm["atmosphere/turb-type"] = float(TURBULENCE_MODELS[w.turbulence])
         if w.turbulence != "none":
             fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = w.turbulence_windspeed_20ft_m_s / FT_M
@@ -265,6 +266,7 @@ class JSBSimQuad:
             "inertia/mass-slugs", "inertia/ixx-slugs_ft2", "inertia/iyy-slugs_ft2", "inertia/izz-slugs_ft2",
             "accelerations/gravity-ft_sec2",
             "atmosphere/total-wind-north-fps", "atmosphere/total-wind-east-fps", "atmosphere/total-wind-down-fps",
+            "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
         )]
         self._contacts_frd_m = (np.array(p.ground.positions_frd_m, dtype=float)
                                 if p.ground is not None else np.zeros((0, 3)))
@@ -295,6 +297,10 @@ class JSBSimQuad:
         self._k = 0
         if not fdm.run_ic():
             raise RuntimeError("JSBSim run_ic failed")
+        # The IC carries no vertical wind: it acts from the first step on.
+        fdm["atmosphere/wind-north-fps"] = wn / FT_M
+        fdm["atmosphere/wind-east-fps"] = we / FT_M
+        fdm["atmosphere/wind-down-fps"] = wd / FT_M
 
     # ------------------------------------------------------------------ disturbances
     def _efficiencies_at(self, t_s: float) -> list[float]:
@@ -376,11 +382,14 @@ class JSBSimQuad:
         u = np.asarray(motor_cmd, dtype=float)
         if u.shape != (self.n_rotors,):
             raise ValueError(f"motor_cmd must have shape ({self.n_rotors},), got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            raise ValueError(f"motor_cmd contains NaN or Inf: {u.tolist()}")
-        if u.min() < 0.0 or u.max() > 1.0:
-            raise ValueError(f"motor_cmd outside [0, 1]: {u.tolist()}")
-        wc = (u * self._omega_max).tolist()
+        ul = u.tolist()
+        # NaN fails every comparison, so one chained test catches NaN, Inf and range.
+        if not all(0.0 <= x <= 1.0 for x in ul):
+            if not np.all(np.isfinite(u)):
+                raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
+            raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
+        om = self._omega_max
+        wc = [x * om for x in ul]
         self._cmd = wc
         run = self._fdm.run
         up, down = self._up, self._down
@@ -436,33 +445,51 @@ class JSBSimQuad:
         lat, lon, r_ft, h_ft = v[0], v[1], v[2], v[3]
         r_m = r_ft * FT_M
         x0 = self.initial_position_ned_m
-        x = np.array([x0[0] + lat * r_m, x0[1] + lon * r_m * math.cos(lat), -h_ft * FT_M])
-        vel = np.array(v[4:7]) * FT_M
-        Om = np.array(v[7:10])
-        Tl2b = np.asarray(self._fdm.get_propagate().get_Tl2b(), dtype=float)
-        R = Tl2b.T.copy()
+        phi, theta, psi = v[21], v[22], v[23]
+        # R = Rz(psi) Ry(theta) Rx(phi) (body FRD -> NED) and its quaternion, from JSBSim's
+        # Euler angles (cheaper than get_Tl2b(); exact away from theta = +-90 deg, where the
+        # angles lose about 1e-8 rad).
+        cph, sph = math.cos(phi), math.sin(phi)
+        cth, sth = math.cos(theta), math.sin(theta)
+        cps, sps = math.cos(psi), math.sin(psi)
+        R = np.array([
+            [cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps],
+            [cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps],
+            [-sth, sph * cth, cph * cth],
+        ])
+        c1, s1 = math.cos(0.5 * phi), math.sin(0.5 * phi)
+        c2, s2 = math.cos(0.5 * theta), math.sin(0.5 * theta)
+        c3, s3 = math.cos(0.5 * psi), math.sin(0.5 * psi)
+        qw = c1 * c2 * c3 + s1 * s2 * s3
+        qv = [qw, s1 * c2 * c3 - c1 * s2 * s3, c1 * s2 * c3 + s1 * c2 * s3, c1 * c2 * s3 - s1 * s2 * c3]
+        if qw < 0.0:
+            qv = [-a for a in qv]
         mass_kg = v[13] * SLUG_KG
-        f_sp = np.array(v[10:13]) * LBF_N / mass_kg
+        k_f = LBF_N / mass_kg
+        f_sp = [v[10] * k_f, v[11] * k_f, v[12] * k_f]
         g = v[17] * FT_M
-        acc = R @ f_sp + np.array([0.0, 0.0, g])
-        J = np.array(v[14:17]) * _SLUGFT2_KGM2
-        wind = np.array(v[18:21]) * FT_M
+        acc = R @ f_sp
+        acc[2] += g
+        x = [x0[0] + lat * r_m, x0[1] + lon * r_m * math.cos(lat), -h_ft * FT_M]
+        flat = np.array(x + [a * FT_M for a in v[4:7]] + v[7:10] + f_sp + qv
+                        + [a * _SLUGFT2_KGM2 for a in v[14:17]] + [a * FT_M for a in v[18:21]]
+                        + list(self._force_now) + list(self._moment_now) + self._w_now)
         # Weight on the gear: any contact point at or below the ground plane (down >= 0).
         wow = bool(self._contacts_frd_m.size) and bool(np.any(x[2] + self._contacts_frd_m @ R[2] > -1e-6))
         return VehicleTruth(
-            t_s=self.t_s,
-            x_ned_m=x,
-            v_ned_m_s=vel,
+            t_s=self._k * self._dt,
+            x_ned_m=flat[0:3],
+            v_ned_m_s=flat[3:6],
             R=R,
-            q_wxyz=np.asarray(R_to_quat(R), dtype=float),
-            Omega_frd_rad_s=Om,
-            specific_force_frd_m_s2=f_sp,
+            q_wxyz=flat[12:16],
+            Omega_frd_rad_s=flat[6:9],
+            specific_force_frd_m_s2=flat[9:12],
             accel_ned_m_s2=acc,
-            omega_rotor_rad_s=np.array(self._w_now, dtype=float),
-            force_dist_ned_N=np.array(self._force_now, dtype=float),
-            moment_dist_frd_Nm=np.array(self._moment_now, dtype=float),
-            wind_ned_m_s=wind,
+            omega_rotor_rad_s=flat[28:],
+            force_dist_ned_N=flat[22:25],
+            moment_dist_frd_Nm=flat[25:28],
+            wind_ned_m_s=flat[19:22],
             mass_kg=float(mass_kg),
-            inertia_diag_kg_m2=J,
-            on_ground=bool(wow),
+            inertia_diag_kg_m2=flat[16:19],
+            on_ground=wow,
         )
