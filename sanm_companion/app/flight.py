@@ -1,0 +1,419 @@
+"""The fly daemon's flight state machine, as pure logic (no sockets, no clocks).
+
+The daemon feeds it what it observed (autopilot HEARTBEATs, COMMAND_ACKs, STATUSTEXTs,
+the state feed's rate and timestamps, signals, safety verdicts) with the wall time of
+the observation, and carries out the actions it returns: send a command, report a
+STATUSTEXT, finish with an exit code. The machine also says what the setpoint stream
+must carry (:attr:`FlightMachine.output`):
+
+* ``"none"``: send nothing (before the autopilot is found; after giving up);
+* ``"neutral"``: all motors 0, streamed so the autopilot sees a live offboard feed
+  before OFFBOARD is asked for (PX4 wants about 1 s of it), and so a lockstep vehicle
+  advances;
+* ``"control"``: the controller's command for the mission (or the landing);
+* ``"idle"``: all motors 0 on the ground after landing, while disarming.
+
+Phases::
+
+    connect -> stream -> prestream -> arming -> offboard -> mission -> disarm -> done
+                                         \\          \\          \\-> landing (signal) -> disarm
+                                          \\-> abort: disarm -> done (exit code kept)
+    failsafe (state feed lost in flight): ask HOLD or LAND, then finish with EXIT_STATE_LOST
+
+Timing: wall time for every I/O timeout (ACK, retries, connect), vehicle time (the
+state messages' own clock) for the pre-stream length, so lockstep and real time
+behave the same. The exit codes are listed in :data:`EXIT_CODES` and docs/daemon.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Optional
+
+from sanm_companion.app.safety import SafetyConfig, refusal_action
+from sanm_companion.mavlink.codec import MAV_RESULT_NAMES, PX4_AUTO_SUB_MODES, PX4_MAIN_MODES, Heartbeat
+
+__all__ = [
+    "FlightConfig", "FlightMachine", "SendCommand", "Report", "Finish", "EXIT_CODES",
+    "EXIT_OK", "EXIT_INTERNAL", "EXIT_USAGE", "EXIT_HEARTBEAT_LOST", "EXIT_STATE_LOST",
+    "EXIT_REFUSED", "EXIT_TAKEN_OVER", "EXIT_NO_VEHICLE", "EXIT_INTERRUPTED_TWICE",
+    "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_DO_SET_MODE", "MAV_CMD_SET_MESSAGE_INTERVAL",
+    "MSG_ID_ODOMETRY", "mode_params",
+]
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+EXIT_HEARTBEAT_LOST = 3
+EXIT_STATE_LOST = 4
+EXIT_REFUSED = 5
+EXIT_TAKEN_OVER = 6
+EXIT_NO_VEHICLE = 7
+EXIT_INTERRUPTED_TWICE = 8
+
+EXIT_CODES = {
+    EXIT_OK: "mission flown (or interrupted) and the vehicle landed and disarmed",
+    EXIT_INTERNAL: "internal error (a bug: the traceback is printed)",
+    EXIT_USAGE: "bad command line or mission file (the message names the file and key)",
+    EXIT_HEARTBEAT_LOST: "autopilot HEARTBEAT lost for heartbeat_timeout_s; setpoints stopped",
+    EXIT_STATE_LOST: "state feed lost (stale beyond the grace); HOLD or LAND requested",
+    EXIT_REFUSED: "the autopilot refused (or never acknowledged) arming, a mode change or disarming",
+    EXIT_TAKEN_OVER: "the autopilot left OFFBOARD or disarmed during the flight",
+    EXIT_NO_VEHICLE: "no autopilot HEARTBEAT, or no state stream at the rate asked for",
+    EXIT_INTERRUPTED_TWICE: "second SIGINT/SIGTERM: LAND requested from the autopilot, daemon left",
+}
+
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MSG_ID_ODOMETRY = 331
+_CUSTOM_MODE_ENABLED = 1.0
+
+
+def mode_params(name: str) -> tuple[float, float, float]:
+    """DO_SET_MODE params (base flag, PX4 main, PX4 sub) for ``"offboard"``, ``"hold"``, ``"land"``."""
+    table = {
+        "offboard": (PX4_MAIN_MODES["OFFBOARD"], 0),
+        "hold": (PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LOITER"]),
+        "land": (PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES["LAND"]),
+    }
+    main, sub = table[name]
+    return (_CUSTOM_MODE_ENABLED, float(main), float(sub))
+
+
+@dataclass(frozen=True)
+class SendCommand:
+    """Send COMMAND_LONG ``command`` with ``params`` (label: for reports)."""
+
+    command: int
+    params: tuple
+    confirmation: int
+    label: str
+
+
+@dataclass(frozen=True)
+class Report:
+    """Send a STATUSTEXT (and print it)."""
+
+    text: str
+    severity: str = "info"
+
+
+@dataclass(frozen=True)
+class Finish:
+    """Stop: the daemon closes the log and exits with ``code``."""
+
+    code: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """Settings of the flight sequence.
+
+    Attributes:
+        control_rate_hz: the ODOMETRY rate asked for, Hz (one controller step per message).
+        connect_timeout_s: wall time to wait for the autopilot's first HEARTBEAT.
+        stream_timeout_s: wall time to wait for the feed at the rate, per request.
+        stream_min_ratio: the measured feed rate must reach this share of the rate asked.
+        stream_min_states: states needed before the rate is judged.
+        prestream_s: vehicle time of neutral setpoints before arming (PX4 wants ~1 s).
+        command_timeout_s: wall time to wait for a COMMAND_ACK before resending.
+        command_resends: resends of an unacknowledged command before giving up.
+        confirm_timeout_s: wall time for the HEARTBEAT to show an accepted command's effect.
+        safety: the :class:`SafetyConfig` (refusal policy, failsafe mode, ...).
+    """
+
+    control_rate_hz: float = 250.0
+    connect_timeout_s: float = 30.0
+    stream_timeout_s: float = 3.0
+    stream_min_ratio: float = 0.8
+    stream_min_states: int = 20
+    prestream_s: float = 1.5
+    command_timeout_s: float = 1.0
+    command_resends: int = 3
+    confirm_timeout_s: float = 3.0
+    safety: SafetyConfig = SafetyConfig()
+
+
+@dataclass
+class _Pending:
+    command: int
+    params: tuple
+    label: str
+    sent_s: float
+    confirmation: int = 0
+    refusals: int = 0
+    retry_at_s: float = math.nan  # set after a refusal: resend then
+    acked_s: float = math.nan     # ACCEPTED at this time; the HEARTBEAT must confirm
+
+
+class FlightMachine:
+    """The flight sequence. Feed it observations; carry out the returned actions.
+
+    Args:
+        cfg: :class:`FlightConfig`.
+
+    Attributes:
+        phase: current phase name (see the module docstring).
+        output: what the setpoint stream carries now (``none/neutral/control/idle``).
+        armed, mode: the autopilot's state from its last HEARTBEAT.
+        finished: the :class:`Finish` once the machine has stopped, else ``None``.
+    """
+
+    def __init__(self, cfg: FlightConfig = FlightConfig()):
+        self.cfg = cfg
+        self.phase = "idle"
+        self.output = "none"
+        self.armed = False
+        self.mode = ""
+        self.finished: Optional[Finish] = None
+        self.interrupts = 0
+        self._phase_since_s = math.nan
+        self._pending: Optional[_Pending] = None
+        self._stream_requests = 0
+        self._prestream_t0: Optional[float] = None
+        self._exit_after_disarm = EXIT_OK
+        self._exit_reason = "mission complete"
+        self._texts: deque = deque(maxlen=8)
+
+    # ------------------------------------------------------------------ helpers
+    def _enter(self, phase: str, now_s: float, output: Optional[str] = None) -> None:
+        self.phase = phase
+        self._phase_since_s = now_s
+        if output is not None:
+            self.output = output
+
+    def _command(self, command: int, params: tuple, label: str, now_s: float) -> SendCommand:
+        self._pending = _Pending(command, tuple(params), label, now_s)
+        return SendCommand(command, tuple(params), 0, label)
+
+    def _finish(self, code: int, reason: str, severity: str = "info") -> list:
+        self.finished = Finish(code, reason)
+        self.output = "none"
+        self._pending = None
+        self._enter("done", self._phase_since_s)
+        return [Report(reason, severity), self.finished]
+
+    def _reasons(self, now_s: float) -> str:
+        recent = [t for (ts, t) in self._texts if now_s - ts <= 3.0]
+        return "; ".join(recent)
+
+    def _disarm(self, now_s: float, code: int, reason: str) -> list:
+        self._exit_after_disarm = code
+        self._exit_reason = reason
+        self._enter("disarm", now_s, "idle")
+        return [Report(f"disarming ({reason})"),
+                self._command(MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), "disarm", now_s)]
+
+    @property
+    def airborne_phase(self) -> bool:
+        """True in the phases where the controller flies the vehicle."""
+        return self.phase in ("mission", "landing")
+
+    # ------------------------------------------------------------------ inputs
+    def start(self, now_s: float) -> list:
+        """Begin: wait for the autopilot."""
+        self._enter("connect", now_s, "none")
+        return [Report("waiting for the autopilot heartbeat")]
+
+    def on_statustext(self, text: str, now_s: float) -> None:
+        """Remember an autopilot STATUSTEXT (reasons for refusals)."""
+        self._texts.append((now_s, text))
+
+    def on_heartbeat(self, hb: Heartbeat, now_s: float) -> list:
+        """An autopilot HEARTBEAT."""
+        if self.finished:
+            return []
+        was_armed, self.armed, self.mode = self.armed, hb.armed, hb.mode
+        acts: list = []
+        if self.phase == "connect":
+            self._enter("stream", now_s, "neutral")
+            self._stream_requests = 1
+            acts.append(Report(f"autopilot found ({hb.mode}, {'armed' if hb.armed else 'disarmed'}); "
+                               f"asking for ODOMETRY at {self.cfg.control_rate_hz:g} Hz"))
+            acts.append(self._stream_request(now_s))
+        elif self.phase == "arming" and hb.armed:
+            self._pending = None
+            self._enter("offboard", now_s)
+            acts.append(Report("armed; asking for OFFBOARD"))
+            acts.append(self._command(MAV_CMD_DO_SET_MODE, mode_params("offboard"), "OFFBOARD", now_s))
+        elif self.phase == "offboard" and hb.offboard and hb.armed:
+            self._pending = None
+            self._enter("mission", now_s, "control")
+            acts.append(Report("OFFBOARD: mission start"))
+        elif self.phase == "offboard" and was_armed and not hb.armed:
+            acts += self._finish(EXIT_REFUSED, "autopilot disarmed before OFFBOARD "
+                                 f"({self._reasons(now_s) or 'no reason given'})", "error")
+        elif self.airborne_phase:
+            if not hb.armed:
+                acts += self._finish(EXIT_TAKEN_OVER, "autopilot disarmed during the flight", "critical")
+            elif not hb.offboard:
+                acts += self._finish(EXIT_TAKEN_OVER, f"autopilot left OFFBOARD (now {hb.mode})", "critical")
+        elif self.phase in ("disarm", "failsafe") and not hb.armed:
+            acts += self._finish(self._exit_after_disarm, f"disarmed: {self._exit_reason}",
+                                 "info" if self._exit_after_disarm == EXIT_OK else "warning")
+        return acts
+
+    def _stream_request(self, now_s: float) -> SendCommand:
+        return self._command(MAV_CMD_SET_MESSAGE_INTERVAL,
+                             (float(MSG_ID_ODOMETRY), 1e6 / self.cfg.control_rate_hz),
+                             "ODOMETRY interval", now_s)
+
+    def on_ack(self, command: int, result: int, now_s: float) -> list:
+        """A COMMAND_ACK for ``command`` with MAV_RESULT ``result``."""
+        p = self._pending
+        if self.finished or p is None or p.command != command:
+            return []
+        name = MAV_RESULT_NAMES.get(result, str(result))
+        if result == 5:  # IN_PROGRESS: keep waiting
+            p.sent_s = now_s
+            return []
+        if result == 0:
+            p.retry_at_s = math.nan
+            p.sent_s = math.inf  # acknowledged: no resend; the phase waits for the HEARTBEAT
+            p.acked_s = now_s
+            if self.phase == "stream":
+                self._pending = None
+            elif self.phase == "failsafe":
+                return self._finish(EXIT_STATE_LOST, f"state feed lost; autopilot accepted {p.label}",
+                                    "critical")
+            return []
+        # refused
+        if self.phase == "stream":
+            self._pending = None
+            return [Report(f"ODOMETRY interval request {name}; checking whether the feed "
+                           "arrives anyway", "warning")]
+        if self.phase == "failsafe":
+            return self._finish(EXIT_STATE_LOST, f"state feed lost; autopilot refused {p.label}: {name}",
+                                "critical")
+        p.refusals += 1
+        why = self._reasons(now_s)
+        text = f"{p.label} refused: {name}" + (f" ({why})" if why else "")
+        if refusal_action(p.refusals, self.cfg.safety) == "retry":
+            p.retry_at_s = now_s + self.cfg.safety.retry_interval_s
+            p.sent_s = math.inf
+            return [Report(f"{text}; retry {p.refusals}/{self.cfg.safety.command_attempts - 1} "
+                           f"in {self.cfg.safety.retry_interval_s:g} s", "warning")]
+        return self._give_up(text, now_s)
+
+    def _give_up(self, text: str, now_s: float) -> list:
+        if self.phase in ("offboard",) and self.armed:
+            return [Report(text, "error")] + self._disarm(now_s, EXIT_REFUSED, text)
+        return self._finish(EXIT_REFUSED, text, "error")
+
+    def on_state_rate(self, rate_hz: float, n_states: int, now_s: float) -> list:
+        """The feed's measured rate (vehicle time) and count; judged in phase ``stream``."""
+        if self.phase != "stream" or self.finished:
+            return []
+        need = self.cfg.stream_min_ratio * self.cfg.control_rate_hz
+        if n_states >= self.cfg.stream_min_states and math.isfinite(rate_hz) and rate_hz >= need:
+            self._pending = None
+            self._enter("prestream", now_s, "neutral")
+            self._prestream_t0 = None
+            return [Report(f"state feed at {rate_hz:.0f} Hz; pre-streaming setpoints")]
+        if now_s - self._phase_since_s > self.cfg.stream_timeout_s * self._stream_requests:
+            if self._stream_requests > self.cfg.command_resends:
+                got = f"{rate_hz:.0f} Hz" if math.isfinite(rate_hz) else "nothing"
+                return self._finish(EXIT_NO_VEHICLE, f"state feed: got {got} after {self._stream_requests} "
+                                    f"requests, need {need:.0f} Hz", "error")
+            self._stream_requests += 1
+            return [self._stream_request(now_s)]
+        return []
+
+    def on_state(self, t_s: float, now_s: float) -> list:
+        """A state with vehicle time ``t_s`` (drives the pre-stream length)."""
+        if self.phase != "prestream" or self.finished:
+            return []
+        if self._prestream_t0 is None or t_s < self._prestream_t0:
+            self._prestream_t0 = t_s
+        if t_s - self._prestream_t0 >= self.cfg.prestream_s:
+            if self.armed:  # armed already (by someone else): go straight to OFFBOARD
+                self._enter("offboard", now_s)
+                return [Report("already armed; asking for OFFBOARD"),
+                        self._command(MAV_CMD_DO_SET_MODE, mode_params("offboard"), "OFFBOARD", now_s)]
+            self._enter("arming", now_s)
+            return [Report("arming"), self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now_s)]
+        return []
+
+    def on_mission_done(self, now_s: float) -> list:
+        """The reference is finished and the vehicle is on the ground."""
+        if not self.airborne_phase or self.finished:
+            return []
+        reason = "mission complete" if self.phase == "mission" else "landed after interrupt"
+        return [Report(f"landed: {reason}")] + self._disarm(now_s, EXIT_OK, reason)
+
+    def on_interrupt(self, now_s: float) -> list:
+        """SIGINT or SIGTERM. The first lands (or disarms, or quits on the ground); the
+        second asks the autopilot to LAND and leaves."""
+        self.interrupts += 1
+        if self.finished:
+            return []
+        if self.interrupts >= 2:
+            acts = [SendCommand(MAV_CMD_DO_SET_MODE, mode_params("land"), 0, "LAND")]
+            return acts + self._finish(EXIT_INTERRUPTED_TWICE, "interrupted again: LAND requested "
+                                       "from the autopilot", "warning")
+        if self.phase in ("idle", "connect", "stream", "prestream"):
+            return self._finish(EXIT_OK, "interrupted before arming")
+        if self.phase in ("arming", "offboard"):
+            return self._disarm(now_s, EXIT_OK, "interrupted before take-off")
+        if self.phase == "mission":
+            self._enter("landing", now_s, "control")
+            return [Report("interrupted: landing", "warning")]
+        return []
+
+    def on_heartbeat_lost(self, now_s: float) -> list:
+        """No autopilot HEARTBEAT for the timeout: stop the setpoints and finish."""
+        if self.finished or self.phase in ("idle", "connect"):
+            return []
+        return self._finish(EXIT_HEARTBEAT_LOST, "autopilot heartbeat lost: setpoints stopped",
+                            "critical")
+
+    def on_state_lost(self, now_s: float) -> list:
+        """The feed stayed stale beyond the grace."""
+        if self.finished or self.phase in ("idle", "connect", "stream", "failsafe"):
+            return []
+        if self.airborne_phase:
+            mode = self.cfg.safety.failsafe_mode
+            self._enter("failsafe", now_s, "none")
+            self._exit_after_disarm = EXIT_STATE_LOST
+            self._exit_reason = "state feed lost"
+            return [Report(f"state feed lost: setpoints stopped, asking for {mode.upper()}", "critical"),
+                    self._command(MAV_CMD_DO_SET_MODE, mode_params(mode), mode.upper(), now_s)]
+        if self.armed:
+            return self._disarm(now_s, EXIT_STATE_LOST, "state feed lost before take-off")
+        return self._finish(EXIT_STATE_LOST, "state feed lost before arming", "error")
+
+    def poll(self, now_s: float) -> list:
+        """Timeouts and retries; call every loop turn."""
+        if self.finished:
+            return []
+        if self.phase == "connect" and now_s - self._phase_since_s > self.cfg.connect_timeout_s:
+            return self._finish(EXIT_NO_VEHICLE, f"no autopilot heartbeat within "
+                                f"{self.cfg.connect_timeout_s:g} s", "error")
+        p = self._pending
+        if p is None:
+            return []
+        if math.isfinite(p.acked_s) and now_s - p.acked_s > self.cfg.confirm_timeout_s:
+            return self._give_up(f"{p.label} accepted but the heartbeat did not show it within "
+                                 f"{self.cfg.confirm_timeout_s:g} s", now_s)
+        if math.isfinite(p.retry_at_s) and now_s >= p.retry_at_s:
+            p.retry_at_s = math.nan
+            p.sent_s = now_s
+            p.confirmation = 0
+            return [SendCommand(p.command, p.params, 0, p.label)]
+        if math.isfinite(p.sent_s) and now_s - p.sent_s > self.cfg.command_timeout_s:
+            if p.confirmation >= self.cfg.command_resends:
+                if self.phase == "stream":  # the rate check decides
+                    self._pending = None
+                    return [Report("no ACK for the ODOMETRY interval request", "warning")]
+                if self.phase == "failsafe":
+                    return self._finish(EXIT_STATE_LOST, f"state feed lost; no ACK for {p.label}",
+                                        "critical")
+                return self._give_up(f"no ACK for {p.label} after {p.confirmation + 1} sends", now_s)
+            p.confirmation += 1
+            p.sent_s = now_s
+            return [SendCommand(p.command, p.params, p.confirmation, p.label)]
+        return []
