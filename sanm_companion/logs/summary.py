@@ -24,9 +24,9 @@ Definitions (times in s; ``t_rel_s`` is the logger's clock since the first recor
   state with the same stamp; otherwise it answers the last state before it in the
   file. A state is **late** if its first answer is written after the next state,
   **missing** if it is never answered (the last state is not judged). Latency is the
-  logger-clock delay from the state's record to its first answer. Only states between
-  the first and the last setpoint are judged (before and after streaming no setpoint
-  is due).
+  logger-clock delay from the state's record to its first answer. Only states from
+  the last one before the first setpoint up to the last setpoint are judged (before
+  and after streaming no setpoint is due).
 """
 
 from __future__ import annotations
@@ -347,8 +347,10 @@ def _setpoints(tlog: Tlog, companion, states: list[Record]) -> dict:
     late = (~missing) & (ans > nxt)
     lat = first_answer_t[:n] - np.array([r.t_rel_s for r in states[:n]])
     lat = lat[~missing]
-    # states before the companion started (or after it stopped) are not its fault
-    active = (st_pos[:n] > sp_pos[0]) & (st_pos[:n] < sp_pos[-1])
+    # judged: from the last state before the first setpoint up to the last setpoint
+    # (before and after streaming no setpoint is due)
+    k0 = max(int(np.searchsorted(st_pos, sp_pos[0])) - 1, 0)
+    active = (np.arange(n) >= k0) & (st_pos[:n] < sp_pos[-1])
     out.update(
         states_judged=int(np.count_nonzero(active)),
         late=int(np.count_nonzero(late & active)), missing=int(np.count_nonzero(missing & active)),

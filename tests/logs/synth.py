@@ -69,6 +69,7 @@ class Flight:
     n_setpoints: int
     counts: dict[str, int] = field(default_factory=dict)
     record_offsets: list[int] = field(default_factory=list)
+    record_types: list[str] = field(default_factory=list)
     size: int = 0
 
 
@@ -78,6 +79,7 @@ class _Writer:
         self.mavs = {}
         self.counts: dict[str, int] = {}
         self.offsets: list[int] = []
+        self.types: list[str] = []
         self.pos = 0
 
     def send(self, t_s: float, msg, sysid: int, compid: int):
@@ -86,6 +88,7 @@ class _Writer:
             mav = self.mavs[(sysid, compid)] = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         rec = struct.pack(">Q", T0_US + int(round(t_s * 1e6))) + bytes(msg.pack(mav))
         self.offsets.append(self.pos)
+        self.types.append(msg.get_type())
         self.fh.write(rec)
         self.pos += len(rec)
         self.counts[msg.get_type()] = self.counts.get(msg.get_type(), 0) + 1
@@ -186,4 +189,46 @@ def write_flight(path, seed: int = 7) -> Flight:
     return Flight(path=str(path), t_state_s=t, x_ned_m=x, x_d_ned_m=x_d, e_x_m=e_x, psi_R=psi,
                   phase=phase, saturated=sat, m_bar_kg=m_bar, J_bar_kg_m2=J_bar, motor_cmd=motor,
                   has_setpoint=has_sp, late=late, n_setpoints=n_sp, counts=dict(w.counts),
-                  record_offsets=list(w.offsets), size=w.pos)
+                  record_offsets=list(w.offsets), record_types=list(w.types), size=w.pos)
+
+
+@dataclass
+class GcsLog:
+    """Truth of a GCS-link log (what MAVProxy records: no SANM array, no setpoints)."""
+
+    path: str
+    t_s: np.ndarray                  # (N,) logger time since start, s
+    lat_e7: np.ndarray               # (N,) wire values as sent
+    lon_e7: np.ndarray
+    alt_mm: np.ndarray
+    relative_alt_mm: np.ndarray
+    vx_cms: np.ndarray
+    hdg_cdeg: np.ndarray             # 65535 = unknown in some rows
+    roll_rad: np.ndarray
+    voltage_mv: int = 12150
+
+
+def write_gcs_log(path, seed: int = 3, n: int = 200) -> GcsLog:
+    """A 20 s GCS-link log at 10 Hz: HEARTBEAT (1 Hz), ATTITUDE, GLOBAL_POSITION_INT, SYS_STATUS."""
+    rng = np.random.default_rng(seed)
+    w = _Writer(path)
+    t = np.arange(n) * 0.1
+    lat = (473977420 + rng.integers(-5000, 5000, n)).astype(np.int64)
+    lon = (85455940 + rng.integers(-5000, 5000, n)).astype(np.int64)
+    alt = rng.integers(480000, 490000, n)
+    rel = rng.integers(0, 10000, n)
+    vx = rng.integers(-300, 300, n)
+    hdg = rng.integers(0, 36000, n)
+    hdg[::7] = 65535
+    roll = rng.normal(0, 0.1, n)
+    for k in range(n):
+        if k % 10 == 0:
+            w.send(t[k], mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 1 | 128, 4 << 16 | 3 << 24, 4, 3), 1, 1)
+            w.send(t[k], mavlink2.MAVLink_sys_status_message(0, 0, 0, 500, 12150, -1, -1, 0, 0, 0, 0, 0, 0), 1, 1)
+        w.send(t[k], mavlink2.MAVLink_attitude_message(int(t[k] * 1000), roll[k], 0.0, 0.5, 0.0, 0.0, 0.0), 1, 1)
+        w.send(t[k], mavlink2.MAVLink_global_position_int_message(
+            int(t[k] * 1000), int(lat[k]), int(lon[k]), int(alt[k]), int(rel[k]), int(vx[k]), 0, 0, int(hdg[k])), 1, 1)
+    w.close()
+    roll32 = roll.astype(np.float32).astype(float)
+    return GcsLog(str(path), t, lat, lon, alt, rel, vx, hdg, roll32)
