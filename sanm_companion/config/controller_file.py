@@ -28,7 +28,7 @@ File format (every key optional except where marked; defaults in ``default.toml`
     J_min_ratio = 0.3
     s_m = 0.5                       # scaling factor of the m_max case
     s_J = 0.05
-    gamma_x = [40.0, 40.0, 40.0]    # W_x learning rates per axis
+    gamma_x = [150.0, 150.0, 150.0] # W_x learning rates per axis
     gamma_R = [200.0, 200.0, 200.0] # W_R learning rates per axis
     r_w_x = 20.0                    # |W_x| bound (projection)
     r_w_R = 200.0                   # |W_R| bound (projection)
@@ -269,7 +269,7 @@ def controller_config_from_table(t: Table) -> ControllerConfig:
         J_min_ratio=J_min,
         s_m=s.float("s_m", 0.5, lo=0.0),
         s_J=s.float("s_J", 0.05, lo=0.0),
-        gamma_x=s.vector("gamma_x", 3, [40.0, 40.0, 40.0], lo=0.0),
+        gamma_x=s.vector("gamma_x", 3, [150.0, 150.0, 150.0], lo=0.0),
         gamma_R=s.vector("gamma_R", 3, [200.0, 200.0, 200.0], lo=0.0),
         r_w_x=s.float("r_w_x", 20.0, lo=0.0, lo_open=True),
         r_w_R=s.float("r_w_R", 200.0, lo=0.0, lo_open=True),
