@@ -60,6 +60,8 @@ SEVERITY = {
     "warning": mavlink.MAV_SEVERITY_WARNING, "notice": mavlink.MAV_SEVERITY_NOTICE,
     "info": mavlink.MAV_SEVERITY_INFO, "debug": mavlink.MAV_SEVERITY_DEBUG,
 }
+_NAN21 = [math.nan] * 21
+
 
 class CodecError(ValueError):
     """A message could not be converted (non-finite field, unknown frame, bad quaternion)."""
