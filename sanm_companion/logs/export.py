@@ -13,8 +13,10 @@ becomes k columns ``name[0]`` ... ``name[k-1]``; NaN is written as ``nan``.
 * CSV holds one message type per file. With one matching type the CSV goes to ``-o``
   (or stdout); with several, ``-o`` is required and names a stem: ``OUT.csv`` becomes
   ``OUT.ODOMETRY.csv``, ``OUT.HEARTBEAT.csv``, ...
-* JSON is JSON Lines: one object per message, ``{"type": ..., <columns>}``, arrays as
-  lists, NaN as ``null``; all types in one stream, file order.
+* JSON is JSON Lines in mavlogdump's shape: one object per message,
+  ``{"meta": {"type", "t_log_s", "t_rel_s", "src_system", "src_component"},
+  "data": {<SI columns>}}``, arrays as lists, NaN as ``null``; all types in one
+  stream, file order.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ from typing import Sequence, TextIO
 from sanm_companion.logs.reader import Tlog, iter_rows
 
 __all__ = ["ExportError", "export", "csv_header"]
+
+
+_META = ("t_log_s", "t_rel_s", "src_system", "src_component")
 
 
 class ExportError(ValueError):
@@ -93,7 +98,9 @@ def export(tlog: Tlog, fmt: str, out: str | None, patterns: Sequence[str] | None
         fh = open(out, "w", encoding="utf-8") if out else stdout
         try:
             for k, r in rows:
-                fh.write(json.dumps({"type": k, **{c: _json_value(v) for c, v in r.items()}}) + "\n")
+                meta = {"type": k, **{c: r[c] for c in _META}}
+                data = {c: _json_value(v) for c, v in r.items() if c not in _META}
+                fh.write(json.dumps({"meta": meta, "data": data}) + "\n")
         finally:
             if out:
                 fh.close()
