@@ -1,0 +1,582 @@
+"""The sim-bridge runner: JSBSim quad + PX4-like autopilot + two MAVLink links, one thread.
+
+:class:`Bridge` owns every resource (the vehicle, the sockets); ``open()`` acquires
+them, ``run(should_stop)`` loops until ``should_stop()`` is true (or ``duration_s`` of
+simulation time has passed), ``close()`` releases them. One ``select()`` loop, no
+threads, so SIGINT/SIGTERM only have to set a flag.
+
+Time:
+
+* Real time: physics advances one control period (``1 / ODOMETRY rate`` of the API
+  link, rounded to whole physics steps) whenever the wall clock says it is due at
+  ``speed`` x real time; the latest valid setpoint is held in between.
+* Lockstep: each SET_ACTUATOR_CONTROL_TARGET (group 0) advances physics one control
+  period with that setpoint and the ODOMETRY of the new state goes out at once. When
+  no setpoint has arrived for ``lockstep_timeout_s`` of wall time, physics free-runs
+  at ``speed`` x real time (so the offboard-loss failsafe, the fallback controller and
+  auto-disarm still act), until the next setpoint.
+
+HEARTBEAT goes out every wall second (and at once on an arm, disarm or mode change);
+everything else is scheduled in simulation time and stamped with it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sanm_companion.core.so3 import R_to_quat, hat, quat_to_R
+from sanm_companion.core.types import VehicleState
+from sim_bridge.autopilot.actuators import ActuatorMapper
+from sim_bridge.autopilot.battery import Battery
+from sim_bridge.autopilot.commander import (
+    FORCE_MAGIC, MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, Commander,
+    Observation, OutputSource, SEV_WARNING,
+)
+from sim_bridge.autopilot.modes import FlightMode, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+from sim_bridge.autopilot.params import ParamStore
+from sim_bridge.link import codec
+from sim_bridge.link.clock import RealTimePacer
+from sim_bridge.link.endpoint import UdpEndpoint
+from sim_bridge.link.scheduler import API_DEFAULT_RATES_HZ, GCS_DEFAULT_RATES_HZ, TelemetryScheduler
+
+__all__ = ["BridgeOptions", "NoiseSpec", "Bridge"]
+
+HEARTBEAT_PERIOD_S = 1.0
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """White Gaussian noise added to the published state (ODOMETRY and the rest).
+
+    Attributes:
+        position_m: std of each NED position component, m.
+        velocity_m_s: std of each NED velocity component, m/s.
+        attitude_rad: std of each small-angle attitude error (body axes), rad.
+        rate_rad_s: std of each body rate, rad/s.
+        seed: seed of the noise generator.
+    """
+
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    attitude_rad: float = 0.0
+    rate_rad_s: float = 0.0
+    seed: int = 0
+
+    @property
+    def active(self) -> bool:
+        """True if any std is positive."""
+        return max(self.position_m, self.velocity_m_s, self.attitude_rad, self.rate_rad_s) > 0.0
+
+
+@dataclass
+class BridgeOptions:
+    """Everything ``sim-bridge`` can be told (the CLI fills it; see ``sim-bridge --help``).
+
+    Attributes:
+        api_url, gcs_url: link URLs (``gcs_url`` None: no GCS link).
+        sysid, compid: the autopilot's MAVLink identity.
+        scenario: scenario file or built-in name (vehicle, disturbances, rates, seed, start).
+        vehicle: vehicle file or built-in name when no scenario is given.
+        lockstep: lockstep time (see module docstring).
+        speed: simulated seconds per wall second (real time, and lockstep free-run).
+        lockstep_timeout_s: wall seconds without a setpoint before lockstep free-runs.
+        odometry_rate_hz: ODOMETRY rate on the API link at start (None: the scenario's
+            control rate, else 250 Hz). Sets the control period.
+        actuator_map: ``"motors"`` or ``"mixer"``.
+        home: geodetic position of local NED (0, 0, 0).
+        noise: state-feed noise.
+        truth_on_api_hz: rate of DEBUG_FLOAT_ARRAY "TRUTH" on the API link (0: off).
+        truth_on_gcs_hz: the same on the GCS link.
+        duration_s: stop after this much simulation time (None: run until stopped).
+        params: parameter overrides at start, name -> value.
+    """
+
+    api_url: str = "udpout:127.0.0.1:14540"
+    gcs_url: str | None = "udpout:127.0.0.1:14550"
+    sysid: int = 1
+    compid: int = 1
+    scenario: str | None = None
+    vehicle: str = "iris"
+    lockstep: bool = False
+    speed: float = 1.0
+    lockstep_timeout_s: float = 0.2
+    odometry_rate_hz: float | None = None
+    actuator_map: str = "motors"
+    home: codec.GeoOrigin = field(default_factory=codec.GeoOrigin)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    truth_on_api_hz: float = 0.0
+    truth_on_gcs_hz: float = 10.0
+    duration_s: float | None = None
+    params: dict = field(default_factory=dict)
+
+
+class _Link:
+    """An endpoint plus its telemetry schedule."""
+
+    def __init__(self, endpoint: UdpEndpoint, scheduler: TelemetryScheduler):
+        self.ep = endpoint
+        self.sched = scheduler
+
+
+class Bridge:
+    """The running bridge. No I/O before :meth:`open`.
+
+    Attributes:
+        stats: bridge counters (``stats_report()`` adds the per-link ones).
+    """
+
+    STAT_KEYS = ("ticks", "lockstep_ticks", "setpoints_valid", "setpoints_refused_nonfinite",
+                 "setpoint_channels_clamped", "setpoints_other_group", "rx_other_system",
+                 "rx_own_sysid", "rx_ignored", "commands", "commands_unsupported", "failsafes",
+                 "realtime_overruns")
+
+    def __init__(self, options: BridgeOptions):
+        self.opt = options
+        self.stats = {k: 0 for k in self.STAT_KEYS}
+        self.vehicle = None
+        self.links: list[_Link] = []
+        self._text_id = 0
+        self._opened = False
+
+    # ================================================================ lifecycle
+    def open(self) -> None:
+        """Load the vehicle/scenario, start JSBSim, open the sockets.
+
+        Raises:
+            sanm_companion.config.validate.ConfigError: a refused scenario or vehicle file.
+            ValueError: a bad option (URL, actuator map, parameter).
+            OSError: a socket could not be bound.
+        """
+        from sim_bridge.vehicle import JSBSimQuad
+
+        o = self.opt
+        if not o.speed > 0 or not math.isfinite(o.speed):
+            raise ValueError(f"--speed must be a positive number, got {o.speed}")
+        disturbances, seed, physics_hz = None, 0, 1000.0
+        x0, yaw0, control_hz = (0.0, 0.0, 0.0), 0.0, None
+        if o.scenario is not None:
+            from sim_bridge.scenario import load_scenario
+
+            sc = load_scenario(o.scenario)
+            params, disturbances, seed, physics_hz = sc.vehicle, sc.disturbances, sc.seed, sc.physics_rate_hz
+            x0, yaw0, control_hz = (sc.initial_position_ned_m[0], sc.initial_position_ned_m[1], 0.0), \
+                sc.initial_yaw_rad, sc.control_rate_hz
+            self.scenario_name = sc.name
+        else:
+            from sanm_companion.config.vehicle_file import load_vehicle
+
+            params = load_vehicle(o.vehicle)
+            self.scenario_name = ""
+        self.params_vehicle = params
+        self.mapper = ActuatorMapper(params, o.actuator_map)
+        self.n_rotors = len(params.rotors)
+        self.param_store = ParamStore()
+        for name, value in o.params.items():
+            ok, why = self.param_store.set(name, value)
+            if not ok:
+                raise ValueError(f"--param {name}={value}: {why}")
+
+        odom_hz = o.odometry_rate_hz if o.odometry_rate_hz is not None else (control_hz or 250.0)
+        if not 0 < odom_hz <= physics_hz:
+            raise ValueError(f"ODOMETRY rate {odom_hz:g} Hz must be in (0, physics rate {physics_hz:g} Hz]")
+        self.physics_hz = float(physics_hz)
+
+        from sim_bridge.autopilot.fallback import FallbackPilot
+
+        self.fallback = FallbackPilot(params)
+        self.vehicle = JSBSimQuad(params, disturbances, physics_rate_hz=physics_hz, seed=seed,
+                                  initial_position_ned_m=x0, initial_yaw_rad=yaw0, on_ground=True)
+        try:
+            self.vehicle.start()
+            api_rates = dict(API_DEFAULT_RATES_HZ, ODOMETRY=odom_hz, DEBUG_FLOAT_ARRAY=o.truth_on_api_hz)
+            api = UdpEndpoint(o.api_url, o.sysid, o.compid, "api")
+            self.links = [_Link(api, TelemetryScheduler(api_rates, physics_hz))]
+            if o.gcs_url:
+                gcs_rates = dict(GCS_DEFAULT_RATES_HZ, DEBUG_FLOAT_ARRAY=o.truth_on_gcs_hz)
+                self.links.append(_Link(UdpEndpoint(o.gcs_url, o.sysid, o.compid, "gcs"),
+                                        TelemetryScheduler(gcs_rates, physics_hz)))
+            for link in self.links:
+                link.ep.open()
+        except BaseException:
+            self.close()
+            raise
+        self._set_tick(odom_hz)
+        self.links[0].sched.set_interval_us("ODOMETRY", self.tick_s * 1e6, 0.0)
+        self.rng = np.random.default_rng(o.noise.seed)
+        self.battery = Battery()
+        self.motor_cmd = np.zeros(self.n_rotors)       # applied last tick
+        self.offboard_cmd = np.zeros(self.n_rotors)    # latest valid setpoint
+        self.truth = self.vehicle.truth()
+        self.snap = self._snapshot(self.truth)
+        self.cmdr = Commander(self.param_store, self._observation())
+        self._hb_seq = self.cmdr.status_seq
+        self._home_seq = -1
+        self._cpu0 = (time.process_time(), time.monotonic())
+        self.load_fraction = 0.0
+        self._opened = True
+
+    def close(self) -> None:
+        """Close the sockets and JSBSim (idempotent)."""
+        for link in self.links:
+            link.ep.close()
+        if self.vehicle is not None:
+            self.vehicle.close()
+        self._opened = False
+
+    def __enter__(self) -> "Bridge":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ================================================================ state
+    @property
+    def t_s(self) -> float:
+        """Simulation time of the current state, s."""
+        return float(self.truth.t_s)
+
+    def _set_tick(self, odom_hz: float) -> None:
+        self.steps_per_tick = max(1, int(round(self.physics_hz / odom_hz)))
+        self.tick_s = self.steps_per_tick / self.physics_hz
+
+    def _snapshot(self, tr) -> codec.Snapshot:
+        x, v, R, w = tr.x_ned_m, tr.v_ned_m_s, tr.R, tr.Omega_frd_rad_s
+        n = self.opt.noise
+        if n.active:
+            x = x + self.rng.normal(0.0, n.position_m, 3)
+            v = v + self.rng.normal(0.0, n.velocity_m_s, 3)
+            dth = self.rng.normal(0.0, n.attitude_rad, 3)
+            ang = float(np.linalg.norm(dth))
+            if ang > 0:
+                K = hat(dth / ang)
+                R = R @ (np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K)
+            w = w + self.rng.normal(0.0, n.rate_rad_s, 3)
+        q = R_to_quat(R) if n.active else tr.q_wxyz
+        return codec.Snapshot(float(tr.t_s), np.asarray(x, float), np.asarray(v, float), np.asarray(q, float),
+                              np.asarray(R, float), np.asarray(w, float),
+                              np.asarray(tr.specific_force_frd_m_s2, float),
+                              np.asarray(tr.wind_ned_m_s, float), self.motor_cmd.copy())
+
+    def _observation(self) -> Observation:
+        s = self.snap
+        return Observation(s.t_s, s.x_ned_m, s.v_ned_m_s, s.R, bool(self.truth.on_ground), self.battery.fraction)
+
+    # ================================================================ the loop
+    def run(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        """Serve until ``should_stop()`` returns True or ``duration_s`` of simulation time passed."""
+        if not self._opened:
+            raise RuntimeError("Bridge.open() first")
+        o = self.opt
+        pacer = RealTimePacer(o.speed)
+        now = time.monotonic()
+        pacer.anchor(now, self.t_s)
+        self._pacer = pacer
+        self._last_sp_wall = -math.inf
+        self._free_running = True
+        next_hb = now
+        fds = {link.ep.fileno(): link for link in self.links}
+        while not should_stop():
+            if o.duration_s is not None and self.t_s >= o.duration_s - 1e-9:
+                break
+            now = time.monotonic()
+            if o.lockstep and not self._free_running:
+                wake = self._last_sp_wall + o.lockstep_timeout_s
+            else:
+                wake = pacer.deadline(self.t_s + self.tick_s)
+            timeout = min(max(0.0, min(wake, next_hb) - now), 0.05)
+            try:
+                readable, _, _ = select.select(list(fds), [], [], timeout)
+            except InterruptedError:
+                readable = []
+            for fd in readable:
+                link = fds[fd]
+                for msg in link.ep.receive():
+                    self._handle(link, msg)
+            now = time.monotonic()
+            if now >= next_hb or self.cmdr.status_seq != self._hb_seq:
+                self._send_heartbeats()
+                if now >= next_hb:
+                    next_hb = next_hb + HEARTBEAT_PERIOD_S if now - next_hb < HEARTBEAT_PERIOD_S else now + HEARTBEAT_PERIOD_S
+            if o.lockstep and not self._free_running:
+                if now - self._last_sp_wall < o.lockstep_timeout_s:
+                    continue
+                self._free_running = True
+                pacer.anchor(now, self.t_s)
+            n = 0
+            while n < 50 and pacer.behind(time.monotonic(), self.t_s + self.tick_s):
+                self._tick()
+                n += 1
+                if o.duration_s is not None and self.t_s >= o.duration_s - 1e-9:
+                    break
+        self.stats["realtime_overruns"] = pacer.overruns
+
+    def _tick(self) -> None:
+        """Advance physics one control period with the current output source; publish."""
+        source = self.cmdr.output_source()
+        if source is OutputSource.OFFBOARD:
+            cmd = self.offboard_cmd
+        elif source in (OutputSource.HOLD, OutputSource.LAND):
+            s = self.snap
+            cmd = self.fallback.step(source, self.cmdr, VehicleState(s.t_s, s.x_ned_m, s.v_ned_m_s, s.R,
+                                                                     s.Omega_frd_rad_s))
+        else:
+            cmd = np.zeros(self.n_rotors)
+        self.motor_cmd = np.array(cmd, dtype=float)
+        self.vehicle.step(self.motor_cmd, self.steps_per_tick)
+        self.battery.step(self.motor_cmd, self.tick_s)
+        self.truth = self.vehicle.truth()
+        self.snap = self._snapshot(self.truth)
+        was_failsafe = self.cmdr.failsafe_active
+        self.cmdr.update(self.t_s, self._observation())
+        if self.cmdr.failsafe_active and not was_failsafe:
+            self.stats["failsafes"] += 1
+        self.stats["ticks"] += 1
+        self._flush_texts()
+        if self.cmdr.status_seq != self._hb_seq:
+            self._send_heartbeats()
+        if self.cmdr.home_seq != self._home_seq:
+            self._home_seq = self.cmdr.home_seq
+            for link in self.links:
+                self._send_telemetry(link, "HOME_POSITION")
+        for link in self.links:
+            for name in link.sched.due(self.t_s):
+                self._send_telemetry(link, name)
+
+    # ================================================================ sending
+    def _send_heartbeats(self) -> None:
+        self._hb_seq = self.cmdr.status_seq
+        for link in self.links:
+            link.ep.send(codec.encode_heartbeat(link.ep.mav, self.cmdr.mode, self.cmdr.armed,
+                                                self.cmdr.failsafe_active))
+
+    def _flush_texts(self) -> None:
+        for st in self.cmdr.drain_messages():
+            self._text_id += 1
+            for link in self.links:
+                for m in codec.encode_statustext_chunks(link.ep.mav, st.severity, st.text, self._text_id):
+                    link.ep.send(m)
+
+    def _send_telemetry(self, link: _Link, name: str) -> bool:
+        mav, s, o, b = link.ep.mav, self.snap, self.opt, self.battery
+        if name == "ODOMETRY":
+            m = codec.encode_odometry(mav, s)
+        elif name == "ATTITUDE_QUATERNION":
+            m = codec.encode_attitude_quaternion(mav, s)
+        elif name == "ATTITUDE":
+            m = codec.encode_attitude(mav, s)
+        elif name == "LOCAL_POSITION_NED":
+            m = codec.encode_local_position_ned(mav, s)
+        elif name == "GLOBAL_POSITION_INT":
+            home_alt = codec.ned_to_geodetic(self.cmdr.home_x_ned_m, o.home)[2]
+            m = codec.encode_global_position_int(mav, s, o.home, home_alt)
+        elif name == "HIGHRES_IMU":
+            m = codec.encode_highres_imu(mav, s, o.home)
+        elif name == "SYS_STATUS":
+            self._update_load()
+            drops = sum(l.ep.stats["rx_bad_crc"] + l.ep.stats["rx_malformed"] + l.ep.stats["rx_truncated"]
+                        + l.ep.stats["rx_unknown_id"] for l in self.links)
+            ok = not self.cmdr.preflight_failures(self.t_s, self._observation()) or self.cmdr.armed
+            m = codec.encode_sys_status(mav, b.voltage_V, b.current_A, b.fraction, ok, self.load_fraction,
+                                        drops, self.stats["setpoints_refused_nonfinite"])
+        elif name == "EXTENDED_SYS_STATE":
+            m = codec.encode_extended_sys_state(mav, self.cmdr.landed_state())
+        elif name == "GPS_RAW_INT":
+            m = codec.encode_gps_raw_int(mav, s, o.home)
+        elif name == "VFR_HUD":
+            m = codec.encode_vfr_hud(mav, s, o.home)
+        elif name == "BATTERY_STATUS":
+            m = codec.encode_battery_status(mav, b.cells, b.cell_voltage_V, b.current_A, b.consumed_mAh,
+                                            b.fraction)
+        elif name == "HOME_POSITION":
+            m = codec.encode_home_position(mav, self.cmdr.home_x_ned_m, self.cmdr.home_yaw_rad, o.home, self.t_s)
+        elif name == "ACTUATOR_OUTPUT_STATUS":
+            m = codec.encode_actuator_output_status(mav, s)
+        elif name == "DEBUG_FLOAT_ARRAY":
+            m = codec.encode_truth(mav, self.t_s, self.truth)
+        elif name == "AUTOPILOT_VERSION":
+            m = codec.encode_autopilot_version(mav, self.opt.sysid)
+        elif name == "HEARTBEAT":
+            m = codec.encode_heartbeat(mav, self.cmdr.mode, self.cmdr.armed, self.cmdr.failsafe_active)
+        else:
+            return False
+        return link.ep.send(m)
+
+    def _update_load(self) -> None:
+        cpu, wall = time.process_time(), time.monotonic()
+        dc, dw = cpu - self._cpu0[0], wall - self._cpu0[1]
+        if dw > 0.2:
+            self.load_fraction = min(1.0, max(0.0, dc / dw))
+            self._cpu0 = (cpu, wall)
+
+    def _ack(self, link: _Link, msg, command: int, result: int) -> None:
+        link.ep.send(link.ep.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+                                                    msg.get_srcComponent()))
+
+    # ================================================================ receiving
+    def _addressed_to_us(self, msg) -> bool:
+        ts = getattr(msg, "target_system", None)
+        if ts is not None and ts not in (0, self.opt.sysid):
+            return False
+        tc = getattr(msg, "target_component", None)
+        if tc is not None and tc not in (0, self.opt.compid):
+            return False
+        return True
+
+    def _handle(self, link: _Link, msg) -> None:
+        if msg.get_srcSystem() == self.opt.sysid and msg.get_srcComponent() == self.opt.compid:
+            self.stats["rx_own_sysid"] += 1
+            return
+        if not self._addressed_to_us(msg):
+            self.stats["rx_other_system"] += 1
+            return
+        t = msg.get_type()
+        if t == "SET_ACTUATOR_CONTROL_TARGET":
+            self._on_setpoint(msg)
+        elif t == "COMMAND_LONG":
+            self._on_command(link, msg, int(msg.command), [msg.param1, msg.param2, msg.param3, msg.param4,
+                                                           msg.param5, msg.param6, msg.param7])
+        elif t == "COMMAND_INT":
+            self._on_command(link, msg, int(msg.command), [msg.param1, msg.param2, msg.param3, msg.param4,
+                                                           float(msg.x), float(msg.y), msg.z])
+        elif t == "SET_MODE":
+            self.stats["commands"] += 1
+            if not int(msg.base_mode) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                res = MAV_RESULT_DENIED
+            else:
+                cm = int(msg.custom_mode)
+                res = self.cmdr.command_set_mode(self.t_s, self._observation(), (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+            self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, res)
+            self._flush_texts()
+        elif t == "PARAM_REQUEST_LIST":
+            for i, spec in enumerate(self.param_store.specs):
+                self._send_param(link, spec.name)
+        elif t == "PARAM_REQUEST_READ":
+            name = msg.param_id if int(msg.param_index) < 0 else None
+            if name is None and 0 <= int(msg.param_index) < len(self.param_store):
+                name = self.param_store.specs[int(msg.param_index)].name
+            if name is not None and self.param_store.spec(name) is not None:
+                self._send_param(link, name)
+        elif t == "PARAM_SET":
+            self._on_param_set(link, msg)
+        elif t == "TIMESYNC":
+            if int(msg.tc1) == 0:
+                link.ep.send(link.ep.mav.timesync_encode(int(round(self.t_s * 1e9)), int(msg.ts1)))
+        elif t == "MISSION_REQUEST_LIST":
+            link.ep.send(link.ep.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                          int(getattr(msg, "mission_type", 0))))
+        else:
+            self.stats["rx_ignored"] += 1
+
+    def _on_setpoint(self, msg) -> None:
+        group, controls = codec.decode_actuator_controls(msg)
+        if group != 0:
+            self.stats["setpoints_other_group"] += 1
+            return
+        mapped = self.mapper.map(controls)
+        if mapped.ok:
+            self.offboard_cmd = mapped.motor_cmd
+            self.stats["setpoints_valid"] += 1
+            self.stats["setpoint_channels_clamped"] += mapped.n_clamped
+            self.cmdr.on_setpoint(self.t_s)
+        else:
+            self.stats["setpoints_refused_nonfinite"] += 1
+        if self.opt.lockstep:
+            self._last_sp_wall = time.monotonic()
+            self._free_running = False
+            self.stats["lockstep_ticks"] += 1
+            self._tick()
+
+    def _on_command(self, link: _Link, msg, cmd: int, p: list) -> None:
+        self.stats["commands"] += 1
+        obs = self._observation()
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(round(p[1])) == FORCE_MAGIC
+            res = self.cmdr.command_arm(self.t_s, obs, arm=p[0] > 0.5, force=force)
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                self.cmdr.messages.append(_statustext(SEV_WARNING, "DO_SET_MODE without a PX4 custom mode"))
+                res = MAV_RESULT_DENIED
+            else:
+                res = self.cmdr.command_set_mode(self.t_s, obs, int(p[1]), int(p[2]))
+        elif cmd == mavlink.MAV_CMD_NAV_LAND:
+            res = self.cmdr.command_set_mode(self.t_s, obs, FlightMode.LAND.main, FlightMode.LAND.sub)
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            res = self._set_interval(link, int(p[0]), p[1])
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = codec.MSG_NAMES.get(int(p[0]))
+            if name is None or not link.sched.known(name):
+                res = MAV_RESULT_DENIED
+            else:
+                link.ep.send(link.ep.mav.message_interval_encode(int(p[0]), link.sched.interval_us(name)))
+                res = MAV_RESULT_ACCEPTED
+        elif cmd in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = 148 if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(p[0])
+            name = codec.MSG_NAMES.get(msg_id)
+            res = MAV_RESULT_ACCEPTED if name and self._send_telemetry(link, name) else MAV_RESULT_UNSUPPORTED
+            self._ack(link, msg, cmd, res)
+            self._flush_texts()
+            return
+        else:
+            self.stats["commands_unsupported"] += 1
+            res = MAV_RESULT_UNSUPPORTED
+        self._ack(link, msg, cmd, res)
+        self._flush_texts()
+
+    def _set_interval(self, link: _Link, msg_id: int, interval_us: float) -> int:
+        name = codec.MSG_NAMES.get(msg_id)
+        if name is None or name in ("HEARTBEAT", "AUTOPILOT_VERSION") or not link.sched.known(name):
+            return MAV_RESULT_DENIED
+        if not link.sched.set_interval_us(name, float(interval_us), self.t_s):
+            return MAV_RESULT_DENIED
+        if name == "ODOMETRY" and link is self.links[0] and link.sched.rate_hz("ODOMETRY") > 0:
+            self._set_tick(link.sched.rate_hz("ODOMETRY"))
+            # one ODOMETRY per control period exactly (the period is whole physics steps)
+            link.sched.set_interval_us("ODOMETRY", self.tick_s * 1e6, self.t_s)
+        return MAV_RESULT_ACCEPTED
+
+    def _send_param(self, link: _Link, name: str) -> None:
+        spec = self.param_store.spec(name)
+        link.ep.send(codec.encode_param_value(link.ep.mav, name, spec.kind, self.param_store.get(name),
+                                              len(self.param_store), self.param_store.index(name)))
+
+    def _on_param_set(self, link: _Link, msg) -> None:
+        name = msg.param_id
+        spec = self.param_store.spec(name)
+        if spec is None:
+            self.cmdr.messages.append(_statustext(SEV_WARNING, f"Parameter {name} not found"))
+            self._flush_texts()
+            return
+        value = codec.decode_param_value(float(msg.param_value), int(msg.param_type), spec.kind)
+        ok, why = self.param_store.set(name, value)
+        if not ok:
+            self.cmdr.messages.append(_statustext(SEV_WARNING, f"PARAM_SET refused: {why}"))
+            self._flush_texts()
+        self._send_param(link, name)   # PX4 answers with the (new or kept) value
+
+    # ================================================================ report
+    def stats_report(self) -> dict:
+        """Bridge and per-link counters, plus the current state summary."""
+        out = dict(self.stats)
+        for link in self.links:
+            for k, v in link.ep.stats.items():
+                out[f"{link.ep.name}.{k}"] = v
+        if self._opened:
+            out.update(t_s=round(self.t_s, 6), armed=self.cmdr.armed, mode=self.cmdr.mode.name,
+                       x_ned_m=[round(float(c), 4) for c in self.truth.x_ned_m])
+        return out
+
+
+def _statustext(severity: int, text: str):
+    from sim_bridge.autopilot.commander import StatusText
+
+    return StatusText(severity, text)

@@ -1,0 +1,188 @@
+"""``sim-bridge``: a JSBSim quadrotor behind a PX4-like MAVLink autopilot.
+
+With no arguments it flies the built-in ``iris`` in real time and looks like PX4 SITL:
+MAVLink 2, sysid 1 / compid 1, sending to 127.0.0.1:14540 (API/offboard link) and
+127.0.0.1:14550 (GCS link), answering on both. Stop it with Ctrl-C or SIGTERM.
+Messages, ports, modes and failsafes: docs/mavlink.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+__all__ = ["main", "build_parser", "options_from_args"]
+
+
+def _pos_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
+
+
+def _home(text: str):
+    from sim_bridge.link.codec import GeoOrigin
+
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (deg, deg, m AMSL), got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -500 <= alt <= 9000):
+        raise argparse.ArgumentTypeError(f"home {text!r} out of range")
+    return GeoOrigin(lat, lon, alt)
+
+
+def _noise(text: str):
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+        if len(vals) != 4 or min(vals) < 0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected POS_M,VEL_M_S,ATT_RAD,RATE_RAD_S (four numbers >= 0), got {text!r}") from None
+    return vals
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sim-bridge`` argument parser."""
+    p = argparse.ArgumentParser(prog="sim-bridge", description=__doc__.splitlines()[0],
+                                epilog="\n".join(__doc__.splitlines()[2:]),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", metavar="PATH",
+                   help="scenario file or built-in name: true vehicle, disturbances, physics rate, "
+                        "seed, start position/heading and control rate (default: none)")
+    p.add_argument("--vehicle", default="iris", metavar="NAME|PATH",
+                   help="vehicle file when no --scenario is given (default: iris)")
+    p.add_argument("--api-url", default="udpout:127.0.0.1:14540", metavar="URL",
+                   help="API/offboard link, udpout:HOST:PORT or udpin:HOST:PORT "
+                        "(default: udpout:127.0.0.1:14540, as PX4 SITL)")
+    p.add_argument("--gcs-url", default="udpout:127.0.0.1:14550", metavar="URL",
+                   help="ground-station link (default: udpout:127.0.0.1:14550); 'none' disables it")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default: 1)")
+    p.add_argument("--compid", type=int, default=1, help="MAVLink component id (default: 1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance physics one control period per actuator setpoint received")
+    p.add_argument("--lockstep-timeout", type=_pos_float, default=0.2, metavar="S",
+                   help="wall seconds without setpoints before lockstep free-runs (default: 0.2)")
+    p.add_argument("--speed", type=_pos_float, default=1.0, metavar="FACTOR",
+                   help="simulated seconds per wall second (default: 1)")
+    p.add_argument("--odometry-rate", type=_pos_float, default=None, metavar="HZ",
+                   help="ODOMETRY rate on the API link = control rate (default: the scenario's "
+                        "control rate, else 250)")
+    p.add_argument("--actuator-map", choices=("motors", "mixer"), default="motors",
+                   help="SET_ACTUATOR_CONTROL_TARGET group 0: motor commands [0,1] (default) or "
+                        "roll/pitch/yaw/thrust through PX4's quad-X mixer")
+    p.add_argument("--home", type=_home, default=None, metavar="LAT,LON,ALT",
+                   help="geodetic position of the start point (default: 47.397742,8.545594,488 as PX4 SITL)")
+    p.add_argument("--noise", type=_noise, default=None, metavar="P,V,A,W",
+                   help="std of the state-feed noise: position m, velocity m/s, attitude rad, rate rad/s")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the state-feed noise (default: 0)")
+    p.add_argument("--truth-rate", type=_nonneg_float, default=10.0, metavar="HZ",
+                   help="DEBUG_FLOAT_ARRAY 'TRUTH' rate on the GCS link (default: 10; 0 off)")
+    p.add_argument("--truth-on-api", type=_nonneg_float, default=0.0, metavar="HZ",
+                   help="DEBUG_FLOAT_ARRAY 'TRUTH' rate on the API link (default: 0, off)")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter at start (repeatable), e.g. COM_OF_LOSS_T=0.5")
+    p.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+                   help="stop after this much simulated time (default: run until stopped)")
+    p.add_argument("--quiet", action="store_true", help="no start banner")
+    return p
+
+
+def options_from_args(args: argparse.Namespace):
+    """Build :class:`~sim_bridge.bridge.BridgeOptions` from parsed arguments."""
+    from sim_bridge.bridge import BridgeOptions, NoiseSpec
+    from sim_bridge.link.codec import GeoOrigin
+
+    noise = NoiseSpec(*args.noise, seed=args.noise_seed) if args.noise else NoiseSpec(seed=args.noise_seed)
+    gcs = None if (args.gcs_url or "").strip().lower() in ("", "none", "off") else args.gcs_url
+    return BridgeOptions(
+        api_url=args.api_url, gcs_url=gcs, sysid=args.sysid, compid=args.compid, scenario=args.scenario,
+        vehicle=args.vehicle, lockstep=args.lockstep, speed=args.speed,
+        lockstep_timeout_s=args.lockstep_timeout, odometry_rate_hz=args.odometry_rate,
+        actuator_map=args.actuator_map, home=args.home or GeoOrigin(), noise=noise,
+        truth_on_api_hz=args.truth_on_api, truth_on_gcs_hz=args.truth_rate, duration_s=args.duration,
+        params=dict(args.param))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``sim-bridge`` console script; returns the exit code.
+
+    Exit codes: 0 stopped by signal or --duration, 2 bad option or file, 1 other failure.
+    The final counters are printed to stderr as one ``sim-bridge stats: {json}`` line.
+    """
+    args = build_parser().parse_args(argv)
+    if not 1 <= args.sysid <= 255 or not 0 <= args.compid <= 255:
+        print("sim-bridge: --sysid must be 1..255 and --compid 0..255", file=sys.stderr)
+        return 2
+    from sanm_companion.config.validate import ConfigError
+    from sim_bridge.bridge import Bridge
+
+    try:
+        opts = options_from_args(args)
+        bridge = Bridge(opts)
+    except ValueError as exc:
+        print(f"sim-bridge: {exc}", file=sys.stderr)
+        return 2
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            bridge.open()
+        except (ConfigError, ValueError) as exc:
+            print(f"sim-bridge: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"sim-bridge: cannot open a link: {exc}", file=sys.stderr)
+            return 2
+        if not args.quiet:
+            links = ", ".join(f"{l.ep.name} {l.ep.url} (local {l.ep.local_address[0]}:{l.ep.local_address[1]})"
+                              for l in bridge.links)
+            print(f"sim-bridge: vehicle {bridge.params_vehicle.name}"
+                  f"{' scenario ' + bridge.scenario_name if bridge.scenario_name else ''}, sysid {opts.sysid}, "
+                  f"{'lockstep' if opts.lockstep else 'real time'} x{opts.speed:g}, "
+                  f"control period {bridge.tick_s * 1e3:g} ms; {links}", file=sys.stderr, flush=True)
+        bridge.run(lambda: stop["flag"])
+        return 0
+    finally:
+        report = bridge.stats_report()
+        bridge.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+        print("sim-bridge stats: " + json.dumps(report, sort_keys=True), file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
