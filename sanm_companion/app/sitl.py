@@ -1,0 +1,193 @@
+"""``sanm-companion sitl``: sim-bridge and the fly daemon as two processes over loopback.
+
+    sanm-companion sitl                       # figure8_wind, SANM, lockstep, tlog under ./out/
+    sanm-companion sitl --scenario hover_nominal --controller geometric --out /tmp/run
+
+What it does:
+
+1. picks free UDP ports on 127.0.0.1 for the API link (the daemon listens there with
+   ``udpin``) and for the bridge's GCS link;
+2. starts ``sanm-companion fly --connect udpin:127.0.0.1:PORT --mission SCENARIO`` and
+   ``sim-bridge --lockstep --scenario SCENARIO --api-url udpout:127.0.0.1:PORT``, each in
+   its own session (a Ctrl-C in the terminal reaches only this launcher, which forwards
+   it to the daemon, so the vehicle lands before the bridge stops);
+3. waits for the daemon to finish the mission, then stops the bridge with SIGINT
+   (SIGKILL after a grace period);
+4. prints the daemon's tracking summary; the tlog is ``OUT/<scenario>-<controller>.tlog``,
+   the summary ``OUT/<scenario>-<controller>-summary.json`` and the bridge's output
+   ``OUT/<scenario>-sim-bridge.log``.
+
+Exit code: 0 when both processes exited 0; otherwise the daemon's code if it was not 0
+(see docs/daemon.md), else 1 (the bridge failed or had to be killed). Each process also
+runs on its own: the two command lines are printed at start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["add_arguments", "run", "free_udp_port", "launch"]
+
+_BRIDGE_MAIN = "import sys; from sim_bridge.cli import main; sys.exit(main())"
+_FLY_MAIN = "import sys; from sanm_companion.cli import main; sys.exit(main())"
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (bind port 0, read it, close)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``sanm-companion sitl``."""
+    parser.add_argument("--scenario", default="figure8_wind", metavar="PATH",
+                        help="scenario file or built-in name (default figure8_wind)")
+    parser.add_argument("--out", default="out", metavar="DIR", help="folder for the tlog and logs (./out)")
+    parser.add_argument("--controller", choices=("sanm", "geometric", "geometric-integral"), default=None,
+                        help="controller law (default: the scenario's)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="run the bridge in real time instead of lockstep")
+    parser.add_argument("--timeout-s", type=float, default=600.0, metavar="S",
+                        help="wall-time limit of the whole run (600 s)")
+    parser.add_argument("--fly-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for the daemon (repeatable), e.g. --fly-arg=--stale-after-s=0.2")
+    parser.add_argument("--bridge-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for sim-bridge (repeatable)")
+
+
+def _stop(proc: subprocess.Popen, sig: int, grace_s: float) -> int:
+    """Send ``sig``, wait ``grace_s``, then SIGKILL; returns the exit code (negative: signal)."""
+    if proc.poll() is None:
+        try:
+            proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10.0)
+    return proc.returncode
+
+
+def launch(scenario: str, out_dir: Path, controller: str | None = None, lockstep: bool = True,
+           fly_args: list[str] | None = None, bridge_args: list[str] | None = None,
+           timeout_s: float = 600.0, echo=print) -> dict:
+    """Run one loopback flight; returns codes and paths (see the module docstring).
+
+    Returns:
+        dict with ``daemon_code``, ``bridge_code``, ``bridge_killed``, ``timed_out``,
+        ``tlog``, ``summary_json``, ``bridge_log``, ``summary`` (parsed JSON or None),
+        ``wall_s``.
+    """
+    from sanm_companion.config.paths import resolve_config
+
+    path = resolve_config(scenario, "scenarios")
+    if not Path(path).exists():
+        raise FileNotFoundError(f"scenario {scenario!r}: {path} does not exist")
+    name = Path(path).stem
+    ctrl = controller or "default"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tlog = out_dir / f"{name}-{ctrl}.tlog"
+    summary_json = out_dir / f"{name}-{ctrl}-summary.json"
+    bridge_log = out_dir / f"{name}-sim-bridge.log"
+    if summary_json.exists():
+        summary_json.unlink()
+    api_port, gcs_port = free_udp_port(), free_udp_port()
+    while gcs_port == api_port:
+        gcs_port = free_udp_port()
+    fly_cmd = [sys.executable, "-c", _FLY_MAIN, "fly", "--connect", f"udpin:127.0.0.1:{api_port}",
+               "--mission", str(path), "--log", str(tlog), "--summary-json", str(summary_json)]
+    if controller:
+        fly_cmd += ["--controller", controller]
+    fly_cmd += list(fly_args or [])
+    bridge_cmd = [sys.executable, "-c", _BRIDGE_MAIN, "--scenario", str(path),
+                  "--api-url", f"udpout:127.0.0.1:{api_port}", "--gcs-url", f"udpout:127.0.0.1:{gcs_port}"]
+    if lockstep:
+        bridge_cmd.append("--lockstep")
+    bridge_cmd += list(bridge_args or [])
+    echo("daemon: sanm-companion " + " ".join(fly_cmd[3:]))
+    echo("bridge: sim-bridge " + " ".join(bridge_cmd[3:]))
+    t0 = time.monotonic()
+    result = {"daemon_code": None, "bridge_code": None, "bridge_killed": False, "timed_out": False,
+              "tlog": str(tlog), "summary_json": str(summary_json), "bridge_log": str(bridge_log),
+              "summary": None, "wall_s": 0.0}
+    interrupted = []
+
+    def on_signal(signum, frame):
+        interrupted.append(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    daemon = bridge = None
+    blog = open(bridge_log, "wb")
+    try:
+        daemon = subprocess.Popen(fly_cmd, start_new_session=True)
+        time.sleep(0.2)  # the daemon binds its port before the bridge starts sending
+        bridge = subprocess.Popen(bridge_cmd, stdout=blog, stderr=subprocess.STDOUT, start_new_session=True)
+        forwarded = 0
+        while daemon.poll() is None:
+            if len(interrupted) > forwarded:
+                forwarded += 1
+                daemon.send_signal(signal.SIGINT)
+            if time.monotonic() - t0 > timeout_s:
+                result["timed_out"] = True
+                _stop(daemon, signal.SIGINT, 20.0)
+                break
+            if bridge.poll() is not None:  # the vehicle went away: the daemon will notice (exit 3)
+                try:
+                    daemon.wait(timeout=10.0)
+                except subprocess.TimeoutExpired:
+                    _stop(daemon, signal.SIGINT, 10.0)
+                break
+            time.sleep(0.05)
+        result["daemon_code"] = daemon.wait(timeout=30.0)
+    finally:
+        if daemon is not None and daemon.poll() is None:
+            _stop(daemon, signal.SIGTERM, 5.0)
+        if bridge is not None:
+            was_running = bridge.poll() is None
+            code = _stop(bridge, signal.SIGINT, 10.0)
+            result["bridge_killed"] = was_running and code == -signal.SIGKILL
+            result["bridge_code"] = code
+        blog.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    result["wall_s"] = time.monotonic() - t0
+    if summary_json.exists():
+        result["summary"] = json.loads(summary_json.read_text())
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    """Fly the loopback SITL run; print the summary. Returns the exit code."""
+    try:
+        r = launch(args.scenario, Path(args.out), args.controller, lockstep=not args.realtime,
+                   fly_args=args.fly_arg, bridge_args=args.bridge_arg, timeout_s=args.timeout_s,
+                   echo=lambda s: print(s, file=sys.stderr, flush=True))
+    except FileNotFoundError as exc:
+        print(f"sanm-companion sitl: error: {exc}", file=sys.stderr)
+        return 2
+    d, b = r["daemon_code"], r["bridge_code"]
+    print(f"sitl: daemon exit {d}, sim-bridge exit {b}"
+          + (" (killed)" if r["bridge_killed"] else "") + (" (timed out)" if r["timed_out"] else "")
+          + f", {r['wall_s']:.1f} s wall; tlog {r['tlog']}; bridge output {r['bridge_log']}")
+    if d not in (0, None):
+        return int(d)
+    if d is None or b not in (0,) or r["timed_out"]:
+        if b not in (0,):
+            tail = Path(r["bridge_log"]).read_text(errors="replace").splitlines()[-10:]
+            print("sim-bridge output (last lines):\n  " + "\n  ".join(tail), file=sys.stderr)
+        return 1
+    return 0
