@@ -57,6 +57,9 @@ class JSBSimQuad:
         initial_yaw_rad: start heading, rad (roll = pitch = 0, at rest).
         on_ground: start resting on the landing gear with the motors stopped; otherwise
             start in the air with every motor at the speed that balances the true weight.
+        initial_rotor_cmd: normalized speed every rotor is at (in steady state) at t = 0,
+            overriding the default above (0 on the ground, :attr:`hover_cmd` in the air);
+            e.g. 0.0 in the air starts a free fall.
 
     Raises:
         ValueError: bad arguments (no I/O happens here; JSBSim is loaded by :meth:`start`).
@@ -65,7 +68,8 @@ class JSBSimQuad:
     def __init__(self, params: VehicleParams, disturbances: DisturbanceSpec | None = None,
                  physics_rate_hz: float = 1000.0, seed: int = 0,
                  initial_position_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
-                 initial_yaw_rad: float = 0.0, on_ground: bool = True):
+                 initial_yaw_rad: float = 0.0, on_ground: bool = True,
+                 initial_rotor_cmd: float | None = None):
         if not (math.isfinite(physics_rate_hz) and 50.0 <= physics_rate_hz <= 10000.0):
             raise ValueError(f"physics_rate_hz must be in [50, 10000], got {physics_rate_hz!r}")
         x0 = np.asarray(initial_position_ned_m, dtype=float)
@@ -115,6 +119,10 @@ class JSBSimQuad:
         if omega_h > self._omega_max:
             raise ValueError(f"true vehicle cannot hover: needs {omega_h:.0f} rad/s > omega_max {self._omega_max:.0f}")
         self._omega_hover = omega_h
+        if initial_rotor_cmd is not None and not (
+                isinstance(initial_rotor_cmd, (int, float)) and 0.0 <= initial_rotor_cmd <= 1.0):
+            raise ValueError(f"initial_rotor_cmd must be in [0, 1] or None, got {initial_rotor_cmd!r}")
+        self._initial_rotor_cmd = initial_rotor_cmd
         self._fdm = None
         self._tmpdir: str | None = None
 
@@ -289,7 +297,10 @@ class JSBSimQuad:
         self._apply_profiles(0.0)
 
         # Motors: state at t = 0 and the input for the first step [0, dt].
-        om = self._omega_hover if not self.on_ground_at_start else 0.0
+        if self._initial_rotor_cmd is not None:
+            om = float(self._initial_rotor_cmd) * self._omega_max
+        else:
+            om = self._omega_hover if not self.on_ground_at_start else 0.0
         self._w_now = [om] * n       # rotor speeds at the current time
         self._w_end = [om] * n       # rotor speeds at the end of the step already committed
         self._cmd = [om] * n         # command driving the committed step
