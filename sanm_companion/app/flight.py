@@ -368,6 +368,9 @@ class FlightMachine:
         """No autopilot HEARTBEAT for the timeout: stop the setpoints and finish."""
         if self.finished or self.phase in ("idle", "connect"):
             return []
+        if self.phase == "failsafe":  # the feed went first; that is the cause to report
+            return self._finish(EXIT_STATE_LOST, "state feed lost, then the autopilot heartbeat: "
+                                f"{self.cfg.safety.failsafe_mode.upper()} requested, no answer", "critical")
         return self._finish(EXIT_HEARTBEAT_LOST, "autopilot heartbeat lost: setpoints stopped",
                             "critical")
 

@@ -157,6 +157,7 @@ class FlyDaemon:
         self._stale_reported = False
         self._t_prev_step = None
         self._hold_since = math.nan
+        self._landed_state: Optional[int] = None  # EXTENDED_SYS_STATE, if the autopilot sends it
         self._nvf_next_t = -math.inf
         self._recent = deque()
         self._hb_next = -math.inf
@@ -312,6 +313,8 @@ class FlyDaemon:
             self._do(self.machine.on_heartbeat(codec.decode_heartbeat(msg), now), now)
         elif kind == "COMMAND_ACK":
             self._do(self.machine.on_ack(msg.command, msg.result, now), now)
+        elif kind == "EXTENDED_SYS_STATE":
+            self._landed_state = int(msg.landed_state)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode("utf-8", "replace")
             text = text.rstrip("\x00")
@@ -525,6 +528,8 @@ class FlyDaemon:
             g = self._ground_ned_m
             on_ground = (abs(float(state.x_ned_m[2]) - float(g[2])) <= self.opt.landed_tol_m
                          and float(np.linalg.norm(state.v_ned_m_s)) <= self.opt.landed_speed_m_s)
+            if self._landed_state is not None:  # the autopilot's land detector has the last word
+                on_ground = on_ground and self._landed_state == 1  # MAV_LANDED_STATE_ON_GROUND
             if on_ground or state.t_s - self._hold_since > 5.0:
                 if not on_ground:
                     self._status("landing reference finished but the vehicle is not on the ground", "warning")

@@ -182,3 +182,11 @@ def test_heartbeat_lost_and_state_lost():
 def test_mode_names_and_params():
     assert fl.mode_params("offboard") == (1.0, 6.0, 0.0)
     assert set(fl.EXIT_CODES) == set(range(9))
+
+
+def test_heartbeat_lost_while_waiting_in_failsafe_reports_the_state_loss():
+    m = fl.FlightMachine()
+    to_mission(m)
+    m.on_state_lost(7.0)
+    f = finish(m.on_heartbeat_lost(10.0))
+    assert f.code == fl.EXIT_STATE_LOST and "heartbeat" in f.reason
