@@ -175,6 +175,9 @@ def _state_stream(tlog: Tlog, vehicle, gap_factor: float) -> tuple[dict, list[Re
         "n": len(recs), "t_first_vehicle_s": _f(t[0]), "t_last_vehicle_s": _f(t[-1]),
         "non_monotonic": int(np.count_nonzero(d <= 0)),
     }
+    span_log = t_rel[-1] - t_rel[0]
+    # > 1: the vehicle's clock ran faster than the logger's (lockstep simulation)
+    out["vehicle_to_logger_clock"] = _f((t[-1] - t[0]) / span_log) if span_log > 0 else None
     if pos.size == 0:
         out.update(nominal_period_s=None, rate_hz=None, gaps=[], n_gaps=0, longest_gap_s=None)
         return out, recs
@@ -325,6 +328,9 @@ def _setpoints(tlog: Tlog, companion, states: list[Record]) -> dict:
     first_answer_t = np.full(len(states), np.nan)
     if states[0].type == "ODOMETRY" and echoed >= 0.5 * len(sps):
         out["matching"] = "time_usec echoes the state stamp"
+        tv = np.array(sp_stamp, dtype=float) * 1e-6
+        if len(sps) > 1 and tv.max() > tv.min():
+            out["rate_vehicle_clock_hz"] = _f((len(sps) - 1) / (tv.max() - tv.min()))
         by_stamp: dict[int, int] = {}
         for k, s in enumerate(st_stamp):
             by_stamp.setdefault(s, k)
@@ -457,6 +463,10 @@ def format_summary(s: dict) -> str:
                  f"nominal {_n(st['rate_hz'], '{:.1f}')} Hz, {st['n_gaps']} gap(s) > "
                  f"{_n(st.get('gap_threshold_s'), '{:.4f}')} s, longest {_n(st['longest_gap_s'], '{:.3f}')} s, "
                  f"{st['non_monotonic']} non-increasing stamp(s)")
+        ratio = st.get("vehicle_to_logger_clock")
+        if ratio is not None and abs(ratio - 1.0) > 0.1:
+            L.append(f"  note: the vehicle's clock ran {ratio:.2f}x the logger's (lockstep simulation?); "
+                     "message rates above are on the logger's clock")
         for g in st["gaps"][:10]:
             L.append(f"  gap at t_rel {g['t_rel_s']:.3f} s (vehicle {g['t_vehicle_s']:.3f} s): "
                      f"{g['duration_s']:.3f} s, ~{g['missing_states']} states missing")
@@ -505,6 +515,8 @@ def format_summary(s: dict) -> str:
     if sp["available"]:
         L.append(f"setpoints  {sp['type']} from {sp['source'][0]}/{sp['source'][1]}: {sp['n']}, "
                  f"{_n(sp['rate_hz'], '{:.1f}')} Hz, max interval {_n(sp['max_interval_s'], '{:.3f}')} s")
+        if sp.get("rate_vehicle_clock_hz") is not None:
+            L.append(f"  {sp['rate_vehicle_clock_hz']:.1f} Hz on the vehicle's clock (echoed state stamps)")
         if sp.get("states_judged"):
             L.append(f"  matched by {sp['matching']}")
             L.append(f"  of {sp['states_judged']} states while streaming: {sp['late']} late (answer after the next state), "

@@ -68,6 +68,8 @@ def test_state_gap(flight, flight_summary):
     assert g["t_vehicle_s"] == pytest.approx(flight.t_state_s[expect[0]])
     assert g["duration_s"] == pytest.approx(d[expect[0]])
     assert g["missing_states"] == round((synth.GAP[1] - synth.GAP[0]) * synth.STATE_HZ)
+    # logger stamps follow the vehicle's clock here (the last state's stamp is its time)
+    assert st["vehicle_to_logger_clock"] == pytest.approx(1.0, abs=1e-9)
 
 
 def test_mode_timeline(flight_summary):
@@ -146,6 +148,8 @@ def test_setpoints_late_and_missing(flight, flight_summary):
     assert sp["latency_max_s"] == pytest.approx(synth.LATE_DELAY_S, abs=1e-6)
     assert sp["latency_median_s"] == pytest.approx(0.0005, abs=1e-6)
     assert sp["matching"].startswith("time_usec")
+    t_sp = flight.t_state_s[flight.has_setpoint]
+    assert sp["rate_vehicle_clock_hz"] == pytest.approx((t_sp.size - 1) / (t_sp[-1] - t_sp[0]), rel=1e-9)
     assert sp["missing_t_rel_s"][0] == pytest.approx(flight.t_state_s[~flight.has_setpoint][0], abs=1e-6)
 
 
