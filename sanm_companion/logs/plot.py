@@ -13,9 +13,13 @@ Panels (titles are stable; tests look for them):
 8. ``Motor commands``: the SET_ACTUATOR_CONTROL_TARGET controls the companion sent
    (normalized [0, 1]), else the SANM array's ``motor_cmd``.
 
-Time is ``t_rel_s`` (logger clock since the first record) on every axis; mode and
-arm changes from the vehicle's HEARTBEAT are marked on every time axis. A panel
-whose data the log does not hold says so instead of being blank.
+Time on every axis is ``t_rel_s`` (logger clock since the first record), except when
+the vehicle's clock ran more than 10 % faster or slower than the logger's (a lockstep
+simulation logged on wall time): then it is the vehicle's clock since the first
+state, every record mapped through the state stream (logger time -> vehicle stamp,
+interpolated; extrapolated at the measured clock ratio outside it). Mode and arm
+changes from the vehicle's HEARTBEAT are marked on every time axis. A panel whose
+data the log does not hold says so instead of being blank.
 
 Rendering uses matplotlib's ``Figure`` with the Agg canvas directly: no pyplot, no
 global backend switch, nothing happens at import time.
@@ -44,11 +48,34 @@ def _none(ax, text):
             color="0.4", wrap=True)
 
 
-def _marks(ax, modes, label: bool):
+def _time_base(pos, st):
+    """(t_rel -> plotted time, axis label); see the module docstring."""
+    ratio = st.get("vehicle_to_logger_clock") if st.get("available") else None
+    if pos is None or len(pos) < 2 or ratio is None or abs(ratio - 1.0) <= 0.1:
+        return (lambda t: np.asarray(t, dtype=float)), "t_rel, s (logger clock)"
+    stamp = "time_s" if "time_s" in pos else "time_boot_s"
+    tr = np.asarray(pos["t_rel_s"], dtype=float)
+    tv = np.maximum.accumulate(np.asarray(pos[stamp], dtype=float))
+    tv = tv - tv[0]
+
+    def f(t):
+        t = np.asarray(t, dtype=float)
+        out = np.interp(t, tr, tv)
+        out = np.where(t < tr[0], (t - tr[0]) * ratio, out)
+        return np.where(t > tr[-1], tv[-1] + (t - tr[-1]) * ratio, out)
+    return f, "t, s (vehicle clock since the first state)"
+
+
+def _marks(ax, modes, tf, label: bool):
+    if not modes:
+        return
+    t = tf([m["t_rel_s"] for m in modes])
+    span = max(float(t[-1] - t[0]), 1e-9)
     for i, m in enumerate(modes):
-        ax.axvline(m["t_rel_s"], color="0.55", lw=0.8, ls=":")
-        if label:
-            ax.text(m["t_rel_s"], 1.0, f" {m['mode']}{'' if m['armed'] else ' (disarmed)'}",
+        ax.axvline(t[i], color="0.55", lw=0.8, ls=":")
+        # of changes closer than 2 % of the span, only the last one is named
+        if label and (i + 1 == len(modes) or t[i + 1] - t[i] > 0.02 * span):
+            ax.text(t[i], 1.0, f" {m['mode']}{'' if m['armed'] else ' (disarmed)'}",
                     transform=ax.get_xaxis_transform(), rotation=90, va="top", ha="left",
                     fontsize=7, color="0.3")
 
@@ -85,21 +112,22 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
         ax.set_title(title, fontsize=10, loc="left")
         ax.grid(True, lw=0.4, alpha=0.5)
     has_sanm = len(sanm) > 0
+    tf, t_label = _time_base(pos, st)
     no_sanm = "no SANM array (DEBUG_FLOAT_ARRAY 'SANM') in this log"
 
     # 1, 2: path and altitude
     if pos is not None and len(pos):
         ax_top.plot(pos["y_m"], pos["x_m"], lw=1.2, label="flown")
-        ax_alt.plot(pos["t_rel_s"], -pos["z_m"], lw=1.2, label="flown")
+        ax_alt.plot(tf(pos["t_rel_s"]), -pos["z_m"], lw=1.2, label="flown")
     else:
         gp = tlog.table("GLOBAL_POSITION_INT", *veh)
         if len(gp):
-            ax_alt.plot(gp["t_rel_s"], gp["relative_alt_m"], lw=1.2, label="flown (relative_alt)")
+            ax_alt.plot(tf(gp["t_rel_s"]), gp["relative_alt_m"], lw=1.2, label="flown (relative_alt)")
         _none(ax_top, "no local position (ODOMETRY / LOCAL_POSITION_NED) in this log")
     if has_sanm:
         xd = sanm["x_d_ned_m"]
         ax_top.plot(xd[:, 1], xd[:, 0], "--", lw=1.0, label="reference x_d")
-        ax_alt.plot(sanm["t_rel_s"], -xd[:, 2], "--", lw=1.0, label="reference")
+        ax_alt.plot(tf(sanm["t_rel_s"]), -xd[:, 2], "--", lw=1.0, label="reference")
     ax_top.set_xlabel("east, m")
     ax_top.set_ylabel("north, m")
     ax_top.set_aspect("equal", adjustable="datalim")
@@ -110,7 +138,7 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
 
     # 3, 4: errors
     if has_sanm:
-        t = sanm["t_rel_s"]
+        t = tf(sanm["t_rel_s"])
         ax_ex.plot(t, np.linalg.norm(sanm["e_x_m"], axis=1), lw=1.0)
         ax_att.plot(t, np.degrees(attitude_angle_from_psi_rad(sanm["psi_R"])), lw=1.0)
     else:
@@ -121,7 +149,7 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
 
     # 5-7: estimates
     if has_sanm:
-        t = sanm["t_rel_s"]
+        t = tf(sanm["t_rel_s"])
         for j, a in enumerate("NED"):
             ax_m.plot(t, sanm["m_bar_kg"][:, j], lw=1.0, label=f"m_bar {a}")
         for j, a in enumerate("FRD"):
@@ -132,9 +160,9 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
             ax_phi.plot(t, sanm["phi_R_bar_rad_s2"][:, j], "--", color=f"C{j}", lw=1.0,
                         label=f"phi_R {a}, rad/s^2")
         if len(truth):
-            ax_m.plot(truth["t_rel_s"], truth["mass_kg"], "k--", lw=1.0, label="true mass")
+            ax_m.plot(tf(truth["t_rel_s"]), truth["mass_kg"], "k--", lw=1.0, label="true mass")
             for j in range(3):
-                ax_J.plot(truth["t_rel_s"], truth["inertia_diag_kg_m2"][:, j], "--", color=f"C{j}",
+                ax_J.plot(tf(truth["t_rel_s"]), truth["inertia_diag_kg_m2"][:, j], "--", color=f"C{j}",
                           lw=0.8, label="true J" if j == 0 else None)
         for ax in (ax_m, ax_J, ax_phi):
             ax.legend(fontsize=7, ncol=2)
@@ -151,11 +179,11 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
         u = sp["controls"]
         used = [i for i in range(u.shape[1]) if np.any(u[:, i] != 0)] or list(range(4))
         for i in used:
-            ax_mot.plot(sp["t_rel_s"], u[:, i], lw=0.8, label=f"motor {i + 1}")
+            ax_mot.plot(tf(sp["t_rel_s"]), u[:, i], lw=0.8, label=f"motor {i + 1}")
         ax_mot.legend(fontsize=7, ncol=4)
     elif has_sanm:
         for i in range(sanm["motor_cmd"].shape[1]):
-            ax_mot.plot(sanm["t_rel_s"], sanm["motor_cmd"][:, i], lw=0.8, label=f"motor {i + 1}")
+            ax_mot.plot(tf(sanm["t_rel_s"]), sanm["motor_cmd"][:, i], lw=0.8, label=f"motor {i + 1}")
         ax_mot.legend(fontsize=7, ncol=4)
     else:
         _none(ax_mot, "no motor commands (SET_ACTUATOR_CONTROL_TARGET or SANM) in this log")
@@ -163,11 +191,13 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
 
     time_axes = (ax_alt, ax_ex, ax_att, ax_m, ax_J, ax_phi, ax_mot)
     for ax in time_axes:
-        _marks(ax, modes, label=ax in (ax_alt, ax_mot))
-        ax.set_xlabel("t_rel, s")
+        _marks(ax, modes, tf, label=ax in (ax_alt, ax_mot))
+        ax.set_xlabel(t_label)
 
     tr = s["tracking"]
-    head = f"{os.path.basename(tlog.path)}: {s['duration_s']:.1f} s"
+    head = f"{os.path.basename(tlog.path)}: {s['duration_s']:.1f} s logged"
+    if t_label.startswith("t, s (vehicle"):
+        head += f" ({float(tf(s['duration_s'])) - float(tf(0.0)):.1f} s on the vehicle's clock)"
     if tr.get("available"):
         o = tr["overall"]
         head += (f", {', '.join(tr['controller'])}, position RMSE {o['rmse_pos_m']:.3f} m, "

@@ -74,7 +74,8 @@ class Flight:
 
 
 class _Writer:
-    def __init__(self, path):
+    def __init__(self, path, logger_rate: float = 1.0):
+        self.logger_rate = logger_rate
         self.fh = open(path, "wb")
         self.mavs = {}
         self.counts: dict[str, int] = {}
@@ -86,7 +87,7 @@ class _Writer:
         mav = self.mavs.get((sysid, compid))
         if mav is None:
             mav = self.mavs[(sysid, compid)] = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        rec = struct.pack(">Q", T0_US + int(round(t_s * 1e6))) + bytes(msg.pack(mav))
+        rec = struct.pack(">Q", T0_US + int(round(t_s * self.logger_rate * 1e6))) + bytes(msg.pack(mav))
         self.offsets.append(self.pos)
         self.types.append(msg.get_type())
         self.fh.write(rec)
@@ -97,10 +98,13 @@ class _Writer:
         self.fh.close()
 
 
-def write_flight(path, seed: int = 7) -> Flight:
-    """Write the synthetic flight to ``path`` and return its truth."""
+def write_flight(path, seed: int = 7, logger_rate: float = 1.0) -> Flight:
+    """Write the synthetic flight to ``path`` and return its truth.
+
+    ``logger_rate`` < 1 stamps the tlog on a clock slower than the vehicle's (a lockstep
+    simulation logged on wall time runs several times faster than real time)."""
     rng = np.random.default_rng(seed)
-    w = _Writer(path)
+    w = _Writer(path, logger_rate)
     n_all = int(DURATION_S * STATE_HZ)
     t_all = np.arange(n_all) / STATE_HZ
     keep = ~((t_all >= GAP[0] - 1e-9) & (t_all < GAP[1] - 1e-9))

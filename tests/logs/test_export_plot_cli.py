@@ -119,6 +119,22 @@ def test_plot_has_every_panel(tmp_path, flight_log):
     np.testing.assert_allclose(np.max(flown), np.max(-flight_log.table("ODOMETRY")["z_m"]))
 
 
+def test_plot_uses_vehicle_clock_when_the_logger_clock_differs(tmp_path):
+    """A lockstep run logged on wall time: the logger's clock runs at 1/4 of the vehicle's."""
+    from sanm_companion.logs.summary import summarize
+    f = synth.write_flight(tmp_path / "lockstep.tlog", logger_rate=0.25)
+    log = read_tlog(f.path)
+    s = summarize(log)
+    assert s["state_stream"]["vehicle_to_logger_clock"] == pytest.approx(4.0, rel=1e-6)
+    assert s["duration_s"] == pytest.approx(0.25 * synth.DURATION_S, abs=0.01)
+    fig = plot_flight(log, tmp_path / "lockstep.png", summary=s)
+    alt = fig.axes[1]
+    assert "vehicle clock" in alt.get_xlabel()
+    np.testing.assert_allclose(alt.lines[0].get_xdata(), f.t_state_s - f.t_state_s[0], atol=1e-6)
+    marks = [l.get_xdata()[0] for l in alt.lines if l.get_linestyle() == ":"]
+    np.testing.assert_allclose(marks, [m[0] for m in synth.MODES], atol=1e-6)
+
+
 def test_plot_log_without_sanm(tmp_path, gcs):
     out = tmp_path / "g.png"
     assert main(["log", "plot", gcs.path, "-o", str(out)]) == 0
