@@ -136,7 +136,7 @@ class Bridge:
 
     STAT_KEYS = ("ticks", "lockstep_ticks", "setpoints_valid", "setpoints_refused_nonfinite",
                  "setpoint_channels_clamped", "setpoints_other_group", "rx_other_system",
-                 "rx_own_sysid", "rx_ignored", "commands", "commands_unsupported", "failsafes",
+                 "rx_own_sysid", "rx_ignored", "rx_handler_errors", "commands", "commands_unsupported", "failsafes",
                  "realtime_overruns")
 
     def __init__(self, options: BridgeOptions):
@@ -301,7 +301,13 @@ class Bridge:
             for fd in readable:
                 link = fds[fd]
                 for msg in link.ep.receive():
-                    self._handle(link, msg)
+                    try:
+                        self._handle(link, msg)
+                    except (ValueError, TypeError, OverflowError, KeyError) as exc:
+                        # a field combination the handler did not expect: drop, count, tell once
+                        self.stats["rx_handler_errors"] += 1
+                        if self.stats["rx_handler_errors"] <= 3:
+                            print(f"sim-bridge: dropped {msg.get_type()}: {exc!r}", file=sys.stderr)
             now = time.monotonic()
             if now >= next_hb or self.cmdr.status_seq != self._hb_seq:
                 self._send_heartbeats()
@@ -455,8 +461,8 @@ class Bridge:
             else:
                 cm = int(msg.custom_mode)
                 res = self.cmdr.command_set_mode(self.t_s, self._observation(), (cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
-            self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, res)
             self._flush_texts()
+            self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, res)
         elif t == "PARAM_REQUEST_LIST":
             for i, spec in enumerate(self.param_store.specs):
                 self._send_param(link, spec.name)
@@ -471,6 +477,10 @@ class Bridge:
         elif t == "TIMESYNC":
             if int(msg.tc1) == 0:
                 link.ep.send(link.ep.mav.timesync_encode(int(round(self.t_s * 1e9)), int(msg.ts1)))
+        elif t == "PING":
+            if int(msg.target_system) == 0:
+                link.ep.send(link.ep.mav.ping_encode(int(msg.time_usec), int(msg.seq), msg.get_srcSystem(),
+                                                     msg.get_srcComponent()))
         elif t == "MISSION_REQUEST_LIST":
             link.ep.send(link.ep.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
                                                           int(getattr(msg, "mission_type", 0))))
@@ -496,9 +506,10 @@ class Bridge:
             self.stats["lockstep_ticks"] += 1
             self._tick()
 
-    def _on_command(self, link: _Link, msg, cmd: int, p: list) -> None:
+    def _on_command(self, link: _Link, msg, cmd: int, params: list) -> None:
         self.stats["commands"] += 1
         obs = self._observation()
+        p = [_finite_or(x, -1.0) for x in params]     # MAVSDK sends NaN for unused params
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = int(round(p[1])) == FORCE_MAGIC
             res = self.cmdr.command_arm(self.t_s, obs, arm=p[0] > 0.5, force=force)
@@ -523,14 +534,14 @@ class Bridge:
             msg_id = 148 if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(p[0])
             name = codec.MSG_NAMES.get(msg_id)
             res = MAV_RESULT_ACCEPTED if name and self._send_telemetry(link, name) else MAV_RESULT_UNSUPPORTED
-            self._ack(link, msg, cmd, res)
             self._flush_texts()
+            self._ack(link, msg, cmd, res)
             return
         else:
             self.stats["commands_unsupported"] += 1
             res = MAV_RESULT_UNSUPPORTED
+        self._flush_texts()        # the reason first, then the ACK (a client reading the ACK has it)
         self._ack(link, msg, cmd, res)
-        self._flush_texts()
 
     def _set_interval(self, link: _Link, msg_id: int, interval_us: float) -> int:
         name = codec.MSG_NAMES.get(msg_id)
@@ -574,6 +585,15 @@ class Bridge:
             out.update(t_s=round(self.t_s, 6), armed=self.cmdr.armed, mode=self.cmdr.mode.name,
                        x_ned_m=[round(float(c), 4) for c in self.truth.x_ned_m])
         return out
+
+
+def _finite_or(x, default: float) -> float:
+    """``x`` as a float if finite, else ``default``."""
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return default
+    return v if math.isfinite(v) else default
 
 
 def _statustext(severity: int, text: str):

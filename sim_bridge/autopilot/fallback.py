@@ -2,9 +2,10 @@
 
 It is the project's geometric SE(3) controller (``make_controller("geometric", ...)``)
 with the bridge's vehicle as its model, tracking a constant-position reference (HOLD)
-or a descent at ``MPC_LAND_SPEED`` below the point where LAND began (LAND; the
-reference is kept at most 1 m below the vehicle so the commanded descent stays gentle
-at touchdown). Frames NED/FRD, SI. No I/O.
+or a descent at ``MPC_LAND_SPEED`` above the point where LAND began (LAND: the
+horizontal reference is that point; vertically the reference moves with the vehicle,
+so the controller tracks the descent speed without winding up a height error, as
+PX4's velocity-controlled landing does). Frames NED/FRD, SI. No I/O.
 """
 
 from __future__ import annotations
@@ -19,9 +20,6 @@ from sim_bridge.autopilot.commander import Commander, OutputSource
 
 __all__ = ["FallbackPilot", "hold_reference", "land_reference"]
 
-LAND_REF_MAX_BELOW_M = 1.0
-
-
 def _heading(yaw_rad: float) -> np.ndarray:
     return np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
 
@@ -32,12 +30,15 @@ def hold_reference(t_s: float, x_ned_m: np.ndarray, yaw_rad: float) -> Trajector
     return TrajectorySample(t_s, np.array(x_ned_m, dtype=float), z, z, z, z, _heading(yaw_rad), z, z)
 
 
-def land_reference(t_s: float, x0_ned_m: np.ndarray, t0_s: float, yaw_rad: float,
-                   speed_m_s: float, z_now_m: float) -> TrajectorySample:
-    """Descent from ``x0_ned_m`` at ``speed_m_s`` (m/s, down) since ``t0_s``, capped 1 m below ``z_now_m``."""
+def land_reference(t_s: float, x0_ned_m: np.ndarray, yaw_rad: float, speed_m_s: float,
+                   z_now_m: float) -> TrajectorySample:
+    """Descent at ``speed_m_s`` (m/s, down) over the north/east of ``x0_ned_m`` (3,).
+
+    The reference height is the vehicle's own ``z_now_m`` (no height error), its
+    velocity ``speed_m_s`` down: a velocity-controlled descent.
+    """
     zeros = np.zeros(3)
-    x = np.array(x0_ned_m, dtype=float)
-    x[2] = min(x[2] + speed_m_s * max(0.0, t_s - t0_s), z_now_m + LAND_REF_MAX_BELOW_M)
+    x = np.array([float(x0_ned_m[0]), float(x0_ned_m[1]), float(z_now_m)])
     v = np.array([0.0, 0.0, speed_m_s])
     return TrajectorySample(t_s, x, v, zeros, zeros, zeros, _heading(yaw_rad), zeros, zeros)
 
@@ -68,7 +69,7 @@ class FallbackPilot:
             ref = hold_reference(meas.t_s, cmdr.hold_x_ned_m, cmdr.hold_yaw_rad)
         elif source is OutputSource.LAND:
             key = ("land", tuple(cmdr.land_x0_ned_m), cmdr.land_t0_s)
-            ref = land_reference(meas.t_s, cmdr.land_x0_ned_m, cmdr.land_t0_s, cmdr.land_yaw_rad,
+            ref = land_reference(meas.t_s, cmdr.land_x0_ned_m, cmdr.land_yaw_rad,
                                  cmdr.params.get("MPC_LAND_SPEED"), float(meas.x_ned_m[2]))
         else:
             raise ValueError(f"the fallback pilot flies HOLD and LAND, not {source.value}")
