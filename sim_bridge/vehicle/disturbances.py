@@ -256,7 +256,8 @@ class DisturbanceSpec:
 
     def payload_mass_at_start_kg(self) -> float:
         """Mass attached at t = 0 (payloads that will be dropped), kg."""
-        return sum(p.mass_kg for p in self.payloads if p.kind == "drop")
+        return sum(p.mass_kg for p in self.payloads if p.kind == "drop" and p.time_s > 0.0) + sum(
+            p.mass_kg for p in self.payloads if p.kind == "pickup" and p.time_s <= 0.0)
 
 
 # ---------------------------------------------------------------------------- parsing

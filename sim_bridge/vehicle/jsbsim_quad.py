@@ -165,7 +165,8 @@ class JSBSimQuad:
 
         p = self.params
         dist = self.disturbances
-        payloads = [PayloadMass(f"payload{i}", ev.mass_kg, ev.location_frd_m, ev.kind == "drop")
+        payloads = [PayloadMass(f"payload{i}", ev.mass_kg, ev.location_frd_m,
+                                (ev.kind == "drop") == (ev.time_s > 0.0))
                     for i, ev in enumerate(dist.payloads)]
         self._tmpdir = tempfile.mkdtemp(prefix="sanm_jsbsim_")
         try:

@@ -307,3 +307,28 @@ def test_bad_deviation_keys_are_refused(iris):
         apply_deviations(iris, Table({"c_T_scale": 0.0}, "s.toml", "vehicle.deviations"))
     with pytest.raises(ConfigError, match="inertia_scale"):
         apply_deviations(iris, Table({"inertia_scale": [1.0, 1.0]}, "s.toml", "vehicle.deviations"))
+
+
+def test_start_writes_a_temporary_model_and_close_removes_it(iris):
+    import os
+    q = JSBSimQuad(iris)
+    assert not q.started                      # the constructor does no I/O
+    q.start()
+    folder = q._tmpdir
+    assert os.path.isfile(os.path.join(folder, "aircraft", "sanm_quad", "sanm_quad.xml"))
+    with pytest.raises(RuntimeError):
+        q.start()
+    q.close()
+    assert not os.path.exists(folder) and not q.started
+    q.close()                                 # idempotent
+
+
+def test_payload_event_at_time_zero_is_already_applied(iris):
+    dist = disturbances_from_table(_table({"payload": [{"kind": "drop", "time_s": 0.0, "mass_kg": 0.3},
+                                                         {"kind": "pickup", "time_s": 0.0, "mass_kg": 0.2}]}))
+    with _quad(iris, dist) as q:
+        assert q.truth().mass_kg == pytest.approx(1.7, rel=1e-7)
+        w = q.hover_cmd * iris.omega_max_rad_s
+        assert 4 * iris.c_T_N_per_radps2 * w * w == pytest.approx(1.7 * G)
+        q.step(np.full(4, q.hover_cmd), 10)
+        assert q.truth().mass_kg == pytest.approx(1.7, rel=1e-7)
