@@ -1,0 +1,348 @@
+"""Evaluation outputs: ``results.json`` (every run), ``results.md`` (tables), PNG charts.
+
+* ``results.json``: the suite, every run's full result (``SimResult.as_dict`` plus the
+  variant, law and seed), the convergence fits and series, the long runs, the summary
+  and the targets check. NaN/inf are written as null.
+* ``results.md``: per scenario, RMSE and maximum position error of each controller
+  (mean over seeds, with the spread), the ratio to the reference (geometric); the mean
+  ratio SANM / geometric-integral; the convergence fits; the long run; the targets.
+* ``rmse.png``: grouped bar chart of the mean position RMSE per scenario and controller;
+  ``convergence.png``: |e_x| after the step per controller (if the suite fits one).
+
+``summarize`` is pure; the ``write_*`` functions do the file I/O.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["summarize", "write_json", "write_markdown", "write_charts", "write_all",
+           "TARGET_RATIO_GEOMETRIC", "TARGET_RATIO_GEOMETRIC_INTEGRAL"]
+
+TARGET_RATIO_GEOMETRIC = 0.5
+"""Target: SANM RMSE <= this x geometric on every disturbance scenario."""
+TARGET_RATIO_GEOMETRIC_INTEGRAL = 0.8
+"""Target: mean over disturbance scenarios of SANM RMSE / geometric-integral RMSE <= this."""
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _mean(xs) -> float | None:
+    xs = [x for x in xs if _finite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def _ratio(a, b) -> float | None:
+    if _finite(a) and _finite(b) and b > 0:
+        return float(a) / float(b)
+    return None
+
+
+def summarize(suite, results: list[dict]) -> dict:
+    """The summary of one evaluation (pure).
+
+    Args:
+        suite: the :class:`~sanm_companion.eval.suite.Suite` flown.
+        results: :func:`~sanm_companion.eval.runner.run_jobs` output.
+
+    Returns:
+        dict with ``scenarios`` (name -> variant -> statistics), ``mean_ratio_sanm_gi``
+        (over disturbance scenarios and over all), ``convergence`` (variant -> fit),
+        ``epsilon_vs_neurons``, ``long`` (list), ``targets`` (list of checks) and
+        ``counts``. RMSE and maximum error are in m.
+    """
+    by_file = {str(p): n for p, n in zip(suite.scenarios, suite.scenario_names)}
+    variants = [v.name for v in suite.controllers]
+    ref = suite.reference
+    scen: dict[str, dict[str, Any]] = {}
+    for name in suite.scenario_names:
+        scen[name] = {}
+        for v in variants:
+            runs = [r for r in results if r["kind"] == "suite" and r["controller"] == v
+                    and by_file.get(r.get("scenario_file")) == name]
+            ok = [r for r in runs if r["status"] == "ok"]
+            rm = [r["rmse_pos_m"] for r in ok if not r["diverged"]]
+            mx = [r["max_pos_err_m"] for r in ok if not r["diverged"]]
+            att = [r["rmse_att_deg"] for r in ok if not r["diverged"]]
+            sat = [r["saturation_frac"] for r in ok if not r["diverged"]]
+            scen[name][v] = {
+                "runs": len(runs), "errors": len(runs) - len(ok),
+                "diverged": sum(1 for r in ok if r["diverged"]),
+                "rmse_pos_m": _mean(rm), "rmse_pos_m_min": min(rm) if rm else None,
+                "rmse_pos_m_max": max(rm) if rm else None,
+                "max_pos_err_m": _mean(mx), "rmse_att_deg": _mean(att),
+                "saturation_frac": _mean(sat),
+            }
+        for v in variants:
+            s = scen[name][v]
+            r = scen[name].get(ref, {})
+            # a diverged or failed run makes the mean meaningless: no ratio then
+            clean = s["diverged"] == 0 and s["errors"] == 0 and r.get("diverged") == 0 and r.get("errors") == 0
+            s["ratio_rmse_to_ref"] = _ratio(s["rmse_pos_m"], r.get("rmse_pos_m")) if clean else None
+            s["ratio_max_to_ref"] = _ratio(s["max_pos_err_m"], r.get("max_pos_err_m")) if clean else None
+
+    def mean_ratio(names, num, den):
+        rs = [_ratio(scen[n][num]["rmse_pos_m"], scen[n][den]["rmse_pos_m"]) for n in names
+              if num in scen[n] and den in scen[n]
+              and scen[n][num]["diverged"] == 0 and scen[n][den]["diverged"] == 0]
+        rs = [r for r in rs if r is not None]
+        return {"mean": float(np.mean(rs)) if rs else None, "scenarios": len(rs),
+                "per_scenario": {n: _ratio(scen[n][num]["rmse_pos_m"], scen[n][den]["rmse_pos_m"])
+                                 for n in names if num in scen[n] and den in scen[n]}}
+
+    dist = list(suite.disturbance_scenarios)
+    gi = {"disturbance": mean_ratio(dist, "sanm", "geometric-integral"),
+          "all": mean_ratio(list(suite.scenario_names), "sanm", "geometric-integral")}
+
+    conv: dict[str, Any] = {}
+    eps_n = []
+    for r in results:
+        if r["kind"] != "convergence":
+            continue
+        conv[r["controller"]] = {k: r.get(k) for k in ("status", "error", "neurons", "fit", "rmse_pos_m",
+                                                       "max_pos_err_m", "diverged", "diverged_reason")}
+        if r["status"] == "ok" and r.get("fit") and r["controller"].startswith("sanm-n"):
+            eps_n.append((r["neurons"], r["fit"]["epsilon"], r["fit"]["beta"]))
+    eps_n.sort()
+    long = [r for r in results if r["kind"] == "long"]
+
+    targets = []
+    if "sanm" in variants and "geometric" in variants and dist:
+        worst = None
+        ok = True
+        for n in dist:
+            s, g = scen[n]["sanm"], scen[n]["geometric"]
+            rr = _ratio(s["rmse_pos_m"], g["rmse_pos_m"]) if s["diverged"] == 0 else None
+            if rr is None or rr > TARGET_RATIO_GEOMETRIC:
+                ok = False
+            if rr is not None and (worst is None or rr > worst[1]):
+                worst = (n, rr)
+        targets.append({"target": f"SANM RMSE <= {TARGET_RATIO_GEOMETRIC} x geometric on every "
+                                  "disturbance scenario", "met": ok,
+                        "detail": (f"worst {worst[0]}: {worst[1]:.3f}" if worst else "no ratio")})
+    if "sanm" in variants and "geometric-integral" in variants and dist:
+        m = gi["disturbance"]["mean"]
+        targets.append({"target": f"mean SANM / geometric-integral RMSE <= "
+                                  f"{TARGET_RATIO_GEOMETRIC_INTEGRAL} over disturbance scenarios",
+                        "met": m is not None and m <= TARGET_RATIO_GEOMETRIC_INTEGRAL,
+                        "detail": "n/a" if m is None else f"{m:.3f} over {gi['disturbance']['scenarios']}"})
+    n_div = sum(1 for r in results if r.get("status") == "ok" and r.get("diverged"))
+    n_err = sum(1 for r in results if r.get("status") != "ok")
+    targets.append({"target": "no divergence", "met": n_div == 0 and n_err == 0,
+                    "detail": f"{n_div} diverged, {n_err} failed of {len(results)} runs"})
+    if len(eps_n) >= 2:
+        eps = [e for _, e, _ in eps_n]
+        falling = all(b <= a for a, b in zip(eps, eps[1:]))
+        targets.append({"target": "epsilon falls as neurons increase", "met": falling,
+                        "detail": ", ".join(f"n={n}: {e:.4g} m" for n, e, _ in eps_n)})
+    return {
+        "scenarios": scen, "reference": ref, "mean_ratio_sanm_gi": gi,
+        "convergence": conv, "epsilon_vs_neurons": [{"neurons": n, "epsilon_m": e, "beta_1_s": b}
+                                                    for n, e, b in eps_n],
+        "long": long, "targets": targets,
+        "counts": {"runs": len(results), "diverged": n_div, "errors": n_err},
+    }
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def suite_info(suite) -> dict:
+    """The suite as a JSON-ready dict."""
+    info = {"name": suite.name, "description": suite.description, "path": str(suite.path),
+            "scenarios": list(suite.scenario_names), "scenario_files": [str(p) for p in suite.scenarios],
+            "disturbance_scenarios": list(suite.disturbance_scenarios),
+            "controllers": [v.name for v in suite.controllers], "seeds": list(suite.seeds),
+            "seed_mode": suite.seed_mode, "duration_s": suite.duration_s, "reference": suite.reference}
+    if suite.convergence is not None:
+        c = suite.convergence
+        info["convergence"] = {"scenario": c.scenario_name, "controllers": [v.name for v in c.controllers],
+                               "step_time_s": c.step_time_s, "duration_s": c.duration_s}
+    return info
+
+
+def write_json(path: Path, suite, results: list[dict], summary: dict, meta: dict) -> None:
+    """Write ``results.json``."""
+    doc = {"suite": suite_info(suite), "meta": meta, "summary": summary, "runs": results}
+    Path(path).write_text(json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+
+
+def _f(x, fmt=".4f") -> str:
+    return "n/a" if not _finite(x) else format(x, fmt)
+
+
+def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: list[str]) -> None:
+    """Write ``results.md``."""
+    ref = summary["reference"]
+    L = [f"# Evaluation: suite `{suite.name}`", ""]
+    if suite.description:
+        L += [suite.description, ""]
+    seeds = ", ".join(map(str, suite.seeds))
+    L += [f"Suite file `{suite.path}`; seeds {'scenario seed + ' if suite.seed_mode == 'offset' else ''}"
+          f"{{{seeds}}}; {summary['counts']['runs']} runs ({summary['counts']['diverged']} diverged, "
+          f"{summary['counts']['errors']} failed); {meta.get('jobs')} worker(s), wall time "
+          f"{_f(meta.get('wall_time_s'), '.1f')} s.", "",
+          "Position error `|e_x|` after each scenario's `settle_s`: RMSE and maximum in m, mean over "
+          f"seeds (RMSE range over seeds in brackets when they differ); ratios are to `{ref}`.", ""]
+    variants = [v.name for v in suite.controllers]
+    # overview: RMSE per scenario x controller
+    L += ["## Overview: position RMSE, m (ratio to " + ref + ")", "",
+          "| scenario | " + " | ".join(variants) + " |",
+          "|---|" + "---:|" * len(variants)]
+    for n in suite.scenario_names:
+        cells = []
+        for v in variants:
+            s = summary["scenarios"][n][v]
+            c = _f(s["rmse_pos_m"])
+            if s["diverged"] or s["errors"]:
+                c += f" ({s['diverged']} div, {s['errors']} err)"
+            elif s["ratio_rmse_to_ref"] is not None and v != ref:
+                c += f" ({s['ratio_rmse_to_ref']:.2f})"
+            cells.append(c)
+        star = " *" if n in suite.disturbance_scenarios else ""
+        L.append(f"| {n}{star} | " + " | ".join(cells) + " |")
+    L += ["", "`*` disturbance scenario (targets are checked on these).", ""]
+    L += ["## Per scenario", ""]
+    for n in suite.scenario_names:
+        L += [f"### {n}", "",
+              f"| controller | RMSE m | max error m | RMSE / {ref} | max / {ref} | attitude RMSE deg | diverged |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+        for v in variants:
+            s = summary["scenarios"][n][v]
+            rm = _f(s["rmse_pos_m"])
+            if _finite(s["rmse_pos_m_min"]) and s["rmse_pos_m_max"] - s["rmse_pos_m_min"] > 5e-5:
+                rm += f" [{s['rmse_pos_m_min']:.4f}, {s['rmse_pos_m_max']:.4f}]"
+            L.append(f"| {v} | {rm} | {_f(s['max_pos_err_m'])} | {_f(s['ratio_rmse_to_ref'], '.3f')} | "
+                     f"{_f(s['ratio_max_to_ref'], '.3f')} | {_f(s['rmse_att_deg'], '.2f')} | "
+                     f"{s['diverged']}/{s['runs']}" + (f" ({s['errors']} failed)" if s["errors"] else "") + " |")
+        L.append("")
+    gi = summary["mean_ratio_sanm_gi"]
+    if gi["all"]["scenarios"]:
+        L += ["## SANM / geometric-integral", "",
+              f"Mean over disturbance scenarios of RMSE(sanm) / RMSE(geometric-integral): "
+              f"**{_f(gi['disturbance']['mean'], '.3f')}** ({gi['disturbance']['scenarios']} scenarios); "
+              f"over all scenarios: {_f(gi['all']['mean'], '.3f')} ({gi['all']['scenarios']}).", "",
+              "| scenario | sanm / geometric-integral |", "|---|---:|"]
+        L += [f"| {n} | {_f(r, '.3f')} |" for n, r in gi["all"]["per_scenario"].items()]
+        L.append("")
+    if summary["convergence"]:
+        c = suite.convergence
+        L += [f"## Convergence after the step ({c.scenario_name}, step at {c.step_time_s:g} s, "
+              f"{c.duration_s:g} s flown)", "",
+              "Envelope `env(t) = max_{s>=t} |e_x|(s)` from the peak after the step, fitted to "
+              "`alpha e^(-beta (t - t_peak)) + epsilon` (least squares, alpha, epsilon >= 0).", "",
+              "| controller | neurons | peak m | t_peak s | alpha m | beta 1/s | epsilon m | fit residual m |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for v, r in summary["convergence"].items():
+            f = r.get("fit") or {}
+            if r["status"] != "ok":
+                L.append(f"| {v} | | failed: {r.get('error')} | | | | | |")
+                continue
+            L.append(f"| {v} | {r.get('neurons') or ''} | {_f(f.get('peak'))} | {_f(f.get('t0_s'), '.2f')} | "
+                     f"{_f(f.get('alpha'))} | {_f(f.get('beta'), '.3f')} | {_f(f.get('epsilon'), '.5f')} | "
+                     f"{_f(f.get('rms_residual'), '.5f')} |")
+        L.append("")
+    if summary["long"]:
+        L += ["## Long run", "",
+              "| controller | flown s | RMSE m | max error m | max \\|W_x\\| | max \\|W_R\\| | "
+              "m_bar range kg | max \\|phi_x_bar\\| m/s^2 | max \\|phi_R_bar\\| rad/s^2 | diverged |",
+              "|---|---:|---:|---:|---:|---:|---|---:|---:|---|"]
+        for r in summary["long"]:
+            if r["status"] != "ok":
+                L.append(f"| {r['controller']} | failed: {r.get('error')} | | | | | | | | |")
+                continue
+            mn, mx = r["min_estimates"], r["max_abs_estimates"]
+            m_rng = f"{min(mn['m_bar_kg']):.3f} .. {max(mx['m_bar_kg']):.3f}"
+            L.append(f"| {r['controller']} | {r['sim_time_s']:.1f} | {_f(r['rmse_pos_m'])} | "
+                     f"{_f(r['max_pos_err_m'])} | {r['max_norm_W_x']:.3f} | {r['max_norm_W_R']:.3f} | "
+                     f"{m_rng} | {max(mx['phi_x_bar_m_s2']):.3f} | {max(mx['phi_R_bar_rad_s2']):.3f} | "
+                     f"{'YES: ' + r['diverged_reason'] if r['diverged'] else 'no'} |")
+        n0 = summary["long"][0].get("noise") or {}
+        L += ["", "State noise (1 sigma): " + ", ".join(f"{k} {v:g}" for k, v in n0.items()), ""]
+    L += ["## Targets", ""]
+    for t in summary["targets"]:
+        L.append(f"- {'MET' if t['met'] else 'NOT MET'}: {t['target']} ({t['detail']})")
+    L.append("")
+    for c in chart_names:
+        L += [f"![{c}]({c})", ""]
+    Path(path).write_text("\n".join(L))
+
+
+def write_charts(out_dir: Path, suite, summary: dict, results: list[dict]) -> list[str]:
+    """Write ``rmse.png`` (and ``convergence.png``); returns the file names written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    variants = [v.name for v in suite.controllers]
+    scen = list(suite.scenario_names)
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.1 * len(scen) * max(1, len(variants)) / 3), 4.8))
+    w = 0.8 / max(1, len(variants))
+    x = np.arange(len(scen))
+    cmap = plt.get_cmap("tab10")
+    for i, v in enumerate(variants):
+        h = [summary["scenarios"][n][v]["rmse_pos_m"] for n in scen]
+        h = [np.nan if y is None else y for y in h]
+        ax.bar(x - 0.4 + w * (i + 0.5), h, w, label=v, color=cmap(i % 10))
+    ax.set_xticks(x)
+    ax.set_xticklabels(scen, rotation=25, ha="right")
+    ax.set_ylabel("position RMSE, m (after settle)")
+    ax.set_yscale("log")
+    ax.set_title(f"suite {suite.name}: mean over {len(suite.seeds)} seed(s)")
+    ax.legend(fontsize=7, ncol=3)
+    ax.grid(axis="y", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(Path(out_dir) / "rmse.png", dpi=110)
+    plt.close(fig)
+    names.append("rmse.png")
+    conv = [r for r in results if r["kind"] == "convergence" and r["status"] == "ok" and r.get("series")]
+    if conv:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for i, r in enumerate(conv):
+            t = np.asarray(r["series"]["t_s"])
+            e = np.asarray(r["series"]["e_norm_m"])
+            ax.plot(t, e, color=cmap(i % 10), lw=1, label=r["controller"])
+            f = r["fit"]
+            tt = t[t >= f["t0_s"]]
+            ax.plot(tt, f["alpha"] * np.exp(-f["beta"] * (tt - f["t0_s"])) + f["epsilon"],
+                    color=cmap(i % 10), lw=1, ls="--")
+        ax.axvline(suite.convergence.step_time_s, color="k", lw=0.8, ls=":")
+        ax.set_xlabel("t, s")
+        ax.set_ylabel("|e_x|, m")
+        ax.set_title(f"{suite.convergence.scenario_name}: error (solid) and fitted envelope (dashed)")
+        ax.legend(fontsize=7, ncol=3)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(Path(out_dir) / "convergence.png", dpi=110)
+        plt.close(fig)
+        names.append("convergence.png")
+    return names
+
+
+def write_all(out_dir: Path, suite, results: list[dict], meta: dict) -> dict:
+    """Summarize and write every output into ``out_dir`` (created). Returns the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(suite, results)
+    charts = write_charts(out_dir, suite, summary, results)
+    write_json(out_dir / "results.json", suite, results, summary, meta)
+    write_markdown(out_dir / "results.md", suite, summary, meta, charts)
+    return summary

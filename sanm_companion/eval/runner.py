@@ -1,0 +1,269 @@
+"""Runs the evaluation's flights in parallel processes, with a text progress bar on stderr.
+
+JSBSim's binding holds the GIL, so each flight runs in its own worker process
+(``concurrent.futures.ProcessPoolExecutor``, ``spawn`` start method: a worker inherits
+nothing but the job). A job is a small picklable :class:`Job`; the worker loads its
+scenario itself and returns a JSON-ready dict. A job that raises is returned as
+``status = "error"`` with the message, so one failure does not lose the other results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Callable, TextIO
+
+import numpy as np
+
+__all__ = ["Job", "Progress", "execute", "run_jobs", "build_jobs"]
+
+ENVELOPE_POINTS = 400
+"""Points of the |e_x| series kept per convergence run (for the plot)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One flight.
+
+    Attributes:
+        kind: ``"suite"`` (metrics via ``run_scenario``), ``"convergence"`` (recorded, fitted)
+            or ``"long"`` (recorded, with state noise, weight norms).
+        scenario: scenario file path (``"suite"``, ``"convergence"``), as a string.
+        variant: controller variant name.
+        seed: the seed the scenario runs with (turbulence; for ``"long"`` also the noise).
+        duration_s: flight time override, s, or None.
+        step_time_s: step time for ``"convergence"``, s.
+        scenario_data, scenario_file: inline scenario table and its file (``"long"``).
+        noise: ``StateNoise`` as a dict (``"long"``).
+    """
+
+    kind: str
+    variant: str
+    scenario: str = ""
+    seed: int | None = None
+    duration_s: float | None = None
+    step_time_s: float | None = None
+    scenario_data: dict | None = None
+    scenario_file: str = ""
+    noise: dict | None = None
+
+    @property
+    def label(self) -> str:
+        """Short text for the progress bar."""
+        from pathlib import Path
+
+        where = Path(self.scenario).stem if self.scenario else "long"
+        return f"{self.kind}:{where}:{self.variant}" + ("" if self.seed is None else f":{self.seed}")
+
+
+def build_jobs(suite, *, long: bool = False) -> list[Job]:
+    """Every job of ``suite``: the long runs (if asked) and the convergence runs first
+    (they are the longest), then scenarios x controllers x seeds."""
+    from sim_bridge.scenario import load_scenario
+
+    jobs: list[Job] = []
+    if long and suite.long is not None:
+        L = suite.long
+        for v in L.controllers:
+            jobs.append(Job("long", v.name, seed=L.seed, duration_s=L.duration_s,
+                            scenario_data=L.scenario_data, scenario_file=L.scenario_file,
+                            noise=dataclasses.asdict(L.noise)))
+    if suite.convergence is not None:
+        c = suite.convergence
+        for v in c.controllers:
+            jobs.append(Job("convergence", v.name, scenario=str(c.scenario), duration_s=c.duration_s,
+                            step_time_s=c.step_time_s))
+    for path in suite.scenarios:
+        base_seed = load_scenario(path).seed
+        for v in suite.controllers:
+            for s in suite.seeds:
+                jobs.append(Job("suite", v.name, scenario=str(path), seed=suite.seed_for(base_seed, s),
+                                duration_s=suite.duration_s))
+    return jobs
+
+
+def execute(job: Job) -> dict:
+    """Fly one job (in whatever process calls it). Never raises: errors come back as
+    ``{"status": "error", "error": ...}`` together with the job's identity."""
+    head = {"kind": job.kind, "controller": job.variant, "seed": job.seed,
+            "scenario_file": job.scenario}
+    try:
+        return {**head, "status": "ok", **_execute(job)}
+    except Exception as exc:  # noqa: BLE001 - reported, not swallowed
+        return {**head, "status": "error", "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(limit=8)}
+
+
+def _execute(job: Job) -> dict:
+    from sanm_companion.eval.variants import parse_variant
+
+    variant = parse_variant(job.variant)
+    if job.kind == "suite":
+        from sanm_companion.app.sim_loop import run_scenario
+        from sim_bridge.scenario import load_scenario
+
+        scn = dataclasses.replace(load_scenario(job.scenario), seed=int(job.seed))
+        r = run_scenario(scn, variant.law, controller_config=variant.configure(scn.controller_config),
+                         duration_s=job.duration_s)
+        d = r.as_dict()
+        d.pop("controller", None)
+        d["law"] = variant.law
+        return d
+    if job.kind == "convergence":
+        from sanm_companion.eval.convergence import fit_step_response
+        from sanm_companion.eval.loop import fly_recorded
+        from sim_bridge.scenario import load_scenario
+
+        scn = load_scenario(job.scenario)
+        rec = fly_recorded(scn, variant.law, variant.configure(scn.controller_config),
+                           duration_s=job.duration_s)
+        out = {"scenario": scn.name, "law": variant.law, "step_time_s": job.step_time_s,
+               "sim_time_s": rec.sim_time_s, "diverged": rec.diverged,
+               "diverged_reason": rec.diverged_reason,
+               "rmse_pos_m": _num(rec.metrics.rmse_pos_m), "max_pos_err_m": _num(rec.metrics.max_pos_err_m)}
+        out["neurons"] = None if variant.law != "sanm" else \
+            variant.configure(scn.controller_config).sanm.network_x.neurons
+        if rec.diverged:
+            out["fit"] = None
+            return out
+        fit = fit_step_response(rec.t_s, rec.e_x_m, float(job.step_time_s))
+        out["fit"] = {k: _num(v) for k, v in fit.as_dict().items()}
+        norm = np.linalg.norm(rec.e_x_m, axis=1)
+        every = max(1, int(math.ceil(norm.size / ENVELOPE_POINTS)))
+        out["series"] = {"t_s": rec.t_s[::every].round(4).tolist(),
+                         "e_norm_m": norm[::every].round(6).tolist()}
+        return out
+    if job.kind == "long":
+        from pathlib import Path
+
+        from sanm_companion.config.validate import Table
+        from sanm_companion.eval.loop import fly_recorded
+        from sanm_companion.eval.suite import StateNoise
+        from sim_bridge.scenario import scenario_from_table
+
+        scn = scenario_from_table(Table(job.scenario_data, job.scenario_file, "long.scenario"),
+                                  Path(job.scenario_file))
+        scn = dataclasses.replace(scn, seed=int(job.seed))
+        noise = StateNoise(**job.noise)
+        rec = fly_recorded(scn, variant.law, variant.configure(scn.controller_config),
+                           duration_s=job.duration_s, noise=noise, noise_seed=int(job.seed))
+        m = rec.metrics
+        return {"scenario": scn.name, "law": variant.law, "sim_time_s": rec.sim_time_s,
+                "diverged": rec.diverged, "diverged_reason": rec.diverged_reason,
+                "noise": dataclasses.asdict(noise),
+                "rmse_pos_m": _num(m.rmse_pos_m), "max_pos_err_m": _num(m.max_pos_err_m),
+                "rmse_att_deg": _num(m.rmse_att_deg), "max_att_deg": _num(m.max_att_deg),
+                "max_norm_W_x": rec.max_norm_W_x, "max_norm_W_R": rec.max_norm_W_R,
+                "max_abs_estimates": rec.max_abs_estimates, "min_estimates": rec.min_estimates,
+                "final_estimates": rec.final_estimates}
+    raise ValueError(f"unknown job kind {job.kind!r}")
+
+
+def _num(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+class Progress:
+    """A text progress bar: ``[#####.....] 12/40  30%  0:21 elapsed  ETA 0:49  last-label``.
+
+    On a terminal the line is redrawn in place; otherwise (CI logs) a line is printed
+    at each 10 % and at the end.
+
+    Args:
+        total: number of items.
+        stream: where to write (default ``sys.stderr``); None writes nothing.
+        width: bar characters.
+        clock: a monotonic clock, s.
+    """
+
+    def __init__(self, total: int, stream: TextIO | None = sys.stderr, width: int = 30,
+                 clock: Callable[[], float] = time.monotonic):
+        self.total = max(int(total), 0)
+        self.stream = stream
+        self.width = width
+        self.clock = clock
+        self.done = 0
+        self.failed = 0
+        self.t0 = clock()
+        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self._last_decile = -1
+
+    @staticmethod
+    def _hms(s: float) -> str:
+        s = int(round(s))
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+    def line(self, label: str = "") -> str:
+        """The current bar as text."""
+        frac = self.done / self.total if self.total else 1.0
+        n = int(round(frac * self.width))
+        el = self.clock() - self.t0
+        eta = el / self.done * (self.total - self.done) if self.done else math.nan
+        eta_s = self._hms(eta) if math.isfinite(eta) else "?"
+        fail = f"  {self.failed} failed" if self.failed else ""
+        return (f"[{'#' * n}{'.' * (self.width - n)}] {self.done}/{self.total} {100 * frac:3.0f}%  "
+                f"{self._hms(el)} elapsed  ETA {eta_s}{fail}  {label}")
+
+    def advance(self, label: str = "", failed: bool = False) -> None:
+        """Count one finished item and redraw."""
+        self.done += 1
+        self.failed += int(failed)
+        if self.stream is None:
+            return
+        if self.tty:
+            self.stream.write("\r\x1b[K" + self.line(label)[:200])
+            if self.done >= self.total:
+                self.stream.write("\n")
+            self.stream.flush()
+            return
+        decile = int(10 * self.done / self.total) if self.total else 10
+        if decile != self._last_decile or self.done >= self.total:
+            self._last_decile = decile
+            self.stream.write(self.line(label) + "\n")
+            self.stream.flush()
+
+
+def run_jobs(jobs: list[Job], n_jobs: int = 1, progress: Progress | None = None) -> list[dict]:
+    """Run ``jobs`` in ``n_jobs`` worker processes (in this process if ``n_jobs == 1``).
+
+    Returns:
+        one result dict per job, in the order of ``jobs``.
+    """
+    results: list[dict | None] = [None] * len(jobs)
+
+    def note(i: int, r: dict) -> None:
+        results[i] = r
+        if progress is not None:
+            progress.advance(jobs[i].label, failed=r.get("status") != "ok")
+
+    if n_jobs <= 1:
+        for i, job in enumerate(jobs):
+            note(i, execute(job))
+        return results  # type: ignore[return-value]
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx)
+    try:
+        futures = {pool.submit(execute, job): i for i, job in enumerate(jobs)}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                i = futures[f]
+                try:
+                    r = f.result()
+                except Exception as exc:  # noqa: BLE001 - a worker died (e.g. killed)
+                    r = {"kind": jobs[i].kind, "controller": jobs[i].variant, "seed": jobs[i].seed,
+                         "scenario_file": jobs[i].scenario, "status": "error", "error": f"worker failed: {type(exc).__name__}: {exc}"}
+                note(i, r)
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return results  # type: ignore[return-value]

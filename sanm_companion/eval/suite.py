@@ -1,0 +1,309 @@
+"""Suite files: which scenarios, controller variants and seeds an evaluation flies.
+
+``configs/suites/*.toml`` (``default``, ``quick``), or any path::
+
+    name = "default"
+    description = "every shipped scenario x 9 controller variants x 3 seeds"
+    scenarios = "all"                      # or a list of built-in names / paths
+    disturbance_scenarios = ["step_force"] # subset of scenarios the targets are checked on
+    controllers = ["geometric", "geometric-integral", "sanm", "sanm-n9"]
+    seeds = 3                              # 3 -> scenario seed + 0, 1, 2; or a list [1, 5, 9]
+    duration_s = 10.0                      # optional: fly this long instead of each scenario's
+    reference = "geometric"                # optional: ratios in results.md are to this variant
+
+    [convergence]                          # optional: fit after a step disturbance
+    scenario = "step_force"
+    controllers = ["geometric", "sanm"]    # default: the suite's controllers
+    step_time_s = 4.0                      # default: the scenario's force step start_s
+    duration_s = 30.0                      # default: the suite's duration_s or the scenario's
+
+    [long]                                 # optional: flown only with ``--long``
+    duration_s = 600.0
+    controllers = ["sanm"]
+    seed = 11
+    position_noise_m = 0.01                # white Gaussian state noise (1 sigma, per axis)
+    velocity_noise_m_s = 0.02
+    attitude_noise_rad = 0.005
+    rate_noise_rad_s = 0.01
+    [long.scenario]                        # an inline scenario (docs/scenarios.md format)
+    ...
+
+Relative paths are resolved against the suite file's folder first. Every refusal is a
+:class:`~sanm_companion.config.validate.ConfigError` naming the suite file and key.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sanm_companion.config.paths import resolve_config
+from sanm_companion.config.validate import ConfigError, Table
+from sanm_companion.eval.variants import Variant, parse_variant
+
+__all__ = ["Suite", "ConvergenceSpec", "LongRunSpec", "StateNoise", "load_suite", "suite_from_table"]
+
+MAX_SEEDS = 100
+MAX_LONG_DURATION_S = 86400.0
+
+
+@dataclass(frozen=True)
+class StateNoise:
+    """White Gaussian noise added to the state the controller sees (1 sigma per axis).
+
+    Attributes:
+        position_m: on x, NED, m.
+        velocity_m_s: on v, NED, m/s.
+        attitude_rad: rotation vector of a body-frame perturbation ``R exp(hat(d))``, rad.
+        rate_rad_s: on Omega, FRD, rad/s.
+    """
+
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    attitude_rad: float = 0.0
+    rate_rad_s: float = 0.0
+
+    @property
+    def any(self) -> bool:
+        """True if any sigma is non-zero."""
+        return any(v > 0.0 for v in (self.position_m, self.velocity_m_s, self.attitude_rad,
+                                     self.rate_rad_s))
+
+
+@dataclass(frozen=True)
+class ConvergenceSpec:
+    """The step-disturbance convergence fit.
+
+    Attributes:
+        scenario: path of the scenario flown.
+        scenario_name: its name.
+        controllers: variants fitted.
+        step_time_s: when the step disturbance starts, s.
+        duration_s: flight time, s.
+    """
+
+    scenario: Path
+    scenario_name: str
+    controllers: tuple[Variant, ...]
+    step_time_s: float
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class LongRunSpec:
+    """The long hover (``--long``).
+
+    Attributes:
+        scenario_data: the inline ``[long.scenario]`` table as parsed (re-validated in the
+            worker, which builds the scenario itself).
+        scenario_file: the suite file (for error messages and relative references).
+        scenario_name: its name.
+        duration_s: simulated time, s.
+        controllers: variants flown.
+        seed: seed of the turbulence and of the state noise.
+        noise: state noise.
+    """
+
+    scenario_data: dict
+    scenario_file: str
+    scenario_name: str
+    duration_s: float
+    controllers: tuple[Variant, ...]
+    seed: int
+    noise: StateNoise
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A validated suite.
+
+    Attributes:
+        name, description, path: from the file.
+        scenarios: scenario files, in order.
+        scenario_names: their names (unique), in the same order.
+        disturbance_scenarios: names the targets are checked on.
+        controllers: variants, in order.
+        seeds: seed offsets (``seeds = N``) or explicit seeds (a list): see ``seed_mode``.
+        seed_mode: ``"offset"`` (added to each scenario's seed) or ``"absolute"``.
+        duration_s: flight time override, s, or None.
+        reference: variant the ratios are taken to.
+        convergence: the convergence fit, or None.
+        long: the long run, or None.
+    """
+
+    name: str
+    description: str
+    path: Path
+    scenarios: tuple[Path, ...]
+    scenario_names: tuple[str, ...]
+    disturbance_scenarios: tuple[str, ...]
+    controllers: tuple[Variant, ...]
+    seeds: tuple[int, ...]
+    seed_mode: str
+    duration_s: float | None
+    reference: str
+    convergence: ConvergenceSpec | None = None
+    long: LongRunSpec | None = None
+    notes: dict = field(default_factory=dict)
+
+    def seed_for(self, scenario_seed: int, seed: int) -> int:
+        """The seed a run uses: ``scenario_seed + seed`` (offset mode) or ``seed``."""
+        return scenario_seed + seed if self.seed_mode == "offset" else seed
+
+
+def load_suite(name_or_path: str | os.PathLike) -> Suite:
+    """Load and validate a suite (built-in name such as ``"quick"``, or a path).
+
+    Every scenario it names is loaded, so a bad reference is refused here, before
+    anything is flown.
+
+    Raises:
+        ConfigError: naming the suite file and the key at fault.
+    """
+    p = resolve_config(name_or_path, "suites")
+    return suite_from_table(Table.load(p), Path(p))
+
+
+def _str_list(t: Table, key: str, default=None) -> list[str] | None:
+    v = t.raw(key, default)
+    if v is None:
+        return None
+    if not isinstance(v, list) or not v or not all(isinstance(s, str) and s for s in v):
+        raise t.error(key, "expected a non-empty list of strings")
+    return list(v)
+
+
+def _variants(t: Table, key: str, default: tuple[Variant, ...] | None = None) -> tuple[Variant, ...]:
+    names = _str_list(t, key, None)
+    if names is None:
+        if default is None:
+            raise t.error(key, "required key is missing")
+        return default
+    out = []
+    for i, n in enumerate(names):
+        try:
+            out.append(parse_variant(n))
+        except ValueError as exc:
+            raise t.error(f"{key}[{i}]", str(exc)) from None
+    if len({v.name for v in out}) != len(out):
+        raise t.error(key, "lists a controller twice")
+    return tuple(out)
+
+
+def _load_scenario_ref(t: Table, key: str, ref: str, here: Path):
+    from sim_bridge.scenario import load_scenario
+
+    path = resolve_config(ref, "scenarios", here)
+    try:
+        return path, load_scenario(path)
+    except ConfigError as exc:
+        raise t.error(key, f"referenced scenario refused: {exc}") from None
+
+
+def _step_time(scn) -> float | None:
+    f = scn.disturbances.force_ned_N
+    if f.kind in ("step", "constant") and f.start_s > 0.0:
+        return float(f.start_s)
+    return None
+
+
+def suite_from_table(t: Table, path: Path) -> Suite:
+    """Build a :class:`Suite` from a parsed suite file; refuses unknown keys."""
+    from sim_bridge.scenario import list_builtin_scenarios, scenario_from_table
+
+    path = Path(path)
+    here = path.resolve().parent
+    name = t.str("name", path.stem)
+    description = t.str("description", "")
+    raw = t.raw("scenarios")
+    if raw == "all":
+        refs = list_builtin_scenarios()
+        keys = [f"scenarios ('all': {r})" for r in refs]
+    else:
+        refs = _str_list(t, "scenarios")
+        keys = [f"scenarios[{i}]" for i in range(len(refs))]
+    paths, names, loaded = [], [], {}
+    for key, ref in zip(keys, refs):
+        p, scn = _load_scenario_ref(t, key, ref, here)
+        if scn.name in loaded:
+            raise t.error(key, f"scenario name {scn.name!r} appears twice")
+        paths.append(p)
+        names.append(scn.name)
+        loaded[scn.name] = scn
+    dist = _str_list(t, "disturbance_scenarios", []) if t.has("disturbance_scenarios") else []
+    for i, d in enumerate(dist):
+        if d not in loaded:
+            raise t.error(f"disturbance_scenarios[{i}]", f"{d!r} is not one of the suite's scenarios "
+                          f"({', '.join(names)})")
+    controllers = _variants(t, "controllers")
+    seeds_raw = t.raw("seeds", 1)
+    if isinstance(seeds_raw, bool):
+        raise t.error("seeds", "expected a count or a list of integers")
+    if isinstance(seeds_raw, int):
+        n = t.int("seeds", lo=1, hi=MAX_SEEDS)
+        seeds, mode = tuple(range(n)), "offset"
+    elif isinstance(seeds_raw, list) and seeds_raw and all(
+            isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2 ** 31 for s in seeds_raw):
+        if len(set(seeds_raw)) != len(seeds_raw) or len(seeds_raw) > MAX_SEEDS:
+            raise t.error("seeds", f"expected at most {MAX_SEEDS} distinct seeds")
+        seeds, mode = tuple(seeds_raw), "absolute"
+    else:
+        raise t.error("seeds", f"expected a count 1..{MAX_SEEDS} or a list of integers in [0, 2^31)")
+    duration = t.float("duration_s", lo=0.0, lo_open=True, hi=MAX_LONG_DURATION_S) \
+        if t.has("duration_s") else None
+    if duration is not None:
+        for n_, scn in loaded.items():
+            if scn.settle_s >= duration:
+                raise t.error("duration_s", f"{duration:g} s is not longer than scenario {n_!r}'s "
+                              f"settle_s = {scn.settle_s:g} s")
+    reference = t.str("reference", "geometric")
+    if reference not in {v.name for v in controllers}:
+        raise t.error("reference", f"{reference!r} is not one of the suite's controllers")
+
+    convergence = None
+    if t.has("convergence"):
+        c = t.section("convergence")
+        ref = c.str("scenario")
+        cpath, cscn = _load_scenario_ref(c, "scenario", ref, here)
+        cctrl = _variants(c, "controllers", controllers)
+        dur = duration if duration is not None else cscn.duration_s
+        dur = c.float("duration_s", dur, lo=0.0, lo_open=True, hi=MAX_LONG_DURATION_S)
+        default_step = _step_time(cscn)
+        if c.has("step_time_s") or default_step is None:
+            if not c.has("step_time_s"):
+                raise c.error("step_time_s", f"required: scenario {cscn.name!r} has no force step to "
+                              "take it from")
+            step = c.float("step_time_s", lo=0.0, lo_open=True, hi=dur, hi_open=True)
+        else:
+            step = default_step
+        if step >= dur:
+            raise c.error("step_time_s", f"step at {step:g} s is not inside the {dur:g} s flight")
+        c.done()
+        convergence = ConvergenceSpec(cpath, cscn.name, cctrl, step, dur)
+
+    long = None
+    if t.has("long"):
+        lt = t.section("long")
+        ldur = lt.float("duration_s", 600.0, lo=0.0, lo_open=True, hi=MAX_LONG_DURATION_S)
+        lctrl = _variants(lt, "controllers", (parse_variant("sanm"),))
+        lseed = lt.int("seed", 0, lo=0, hi=2 ** 31 - 1)
+        noise = StateNoise(
+            position_m=lt.float("position_noise_m", 0.0, lo=0.0, hi=1.0),
+            velocity_m_s=lt.float("velocity_noise_m_s", 0.0, lo=0.0, hi=10.0),
+            attitude_rad=lt.float("attitude_noise_rad", 0.0, lo=0.0, hi=0.5),
+            rate_rad_s=lt.float("rate_noise_rad_s", 0.0, lo=0.0, hi=10.0),
+        )
+        st = lt.section("scenario")
+        try:  # validate now; the worker re-parses the same table
+            lscn = scenario_from_table(Table(st.data, t.file, st.prefix), path)
+        except ConfigError as exc:
+            raise exc from None
+        lt.done()
+        long = LongRunSpec(st.data, t.file, lscn.name, ldur, lctrl, lseed, noise)
+
+    t.done()
+    return Suite(name=name, description=description, path=path, scenarios=tuple(paths),
+                 scenario_names=tuple(names), disturbance_scenarios=tuple(dist),
+                 controllers=controllers, seeds=seeds, seed_mode=mode, duration_s=duration,
+                 reference=reference, convergence=convergence, long=long)
