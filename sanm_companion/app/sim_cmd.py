@@ -68,10 +68,10 @@ def format_summary(result, scenario=None) -> str:
         f"controller  {r.controller}",
         f"flown       {r.sim_time_s:.2f} s simulated in {r.wall_time_s:.2f} s "
         f"({r.realtime_factor:.1f}x real time), {r.control_steps} control / {r.physics_steps} physics steps",
-        f"position    RMSE {_f(r.rmse_pos_m, '.4f')} m   max {_f(r.max_pos_err_m, '.4f')} m   "
-        f"per axis N/E/D {' / '.join(_f(v, '.4f') for v in r.rmse_pos_axis_m)} m   "
+        f"position    RMSE {_f(r.rmse_pos_m, '.4g')} m   max {_f(r.max_pos_err_m, '.4g')} m   "
+        f"per axis N/E/D {' / '.join(_f(v, '.3g') for v in r.rmse_pos_axis_m)} m   "
         f"(after {r.settle_s:g} s settle)",
-        f"attitude    RMSE {_f(r.rmse_att_deg, '.3f')} deg   max {_f(r.max_att_deg, '.3f')} deg",
+        f"attitude    RMSE {_f(r.rmse_att_deg, '.4g')} deg   max {_f(r.max_att_deg, '.4g')} deg",
         f"saturation  {_f(100.0 * r.saturation_frac, '.1f')} % of control steps",
         f"diverged    {'YES: ' + r.diverged_reason if r.diverged else 'no'}",
     ]
