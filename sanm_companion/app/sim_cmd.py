@@ -88,6 +88,7 @@ def format_summary(result, scenario=None) -> str:
                 tv = [tv]
             true = " ".join(f"{v:9.4g}" for v in tv) if tv is not None else "n/a"
             lines.append(f"  {est_key:<18}{est}   vs {true}")
+        lines.append("  (true phi_x: external force / true mass, wind drag and thrust model errors not included)")
     if r.log_path:
         total = sum(r.log_counts.values())
         lines.append(f"log         {r.log_path} ({total} messages)")
