@@ -10,11 +10,13 @@ Time:
 * Real time: physics advances one control period (``1 / ODOMETRY rate`` of the API
   link, rounded to whole physics steps) whenever the wall clock says it is due at
   ``speed`` x real time; the latest valid setpoint is held in between.
-* Lockstep: each SET_ACTUATOR_CONTROL_TARGET (group 0) advances physics one control
-  period with that setpoint and the ODOMETRY of the new state goes out at once. When
-  no setpoint has arrived for ``lockstep_timeout_s`` of wall time, physics free-runs
-  at ``speed`` x real time (so the offboard-loss failsafe, the fallback controller and
-  auto-disarm still act), until the next setpoint.
+* Lockstep: time stands still at t = 0 until the first SET_ACTUATOR_CONTROL_TARGET
+  (the t = 0 ODOMETRY is repeated every ``lockstep_timeout_s`` meanwhile). Each
+  setpoint (group 0) then advances physics one control period with that setpoint and
+  the ODOMETRY of the new state goes out at once. When no setpoint has arrived for
+  ``lockstep_timeout_s`` of wall time, physics free-runs at ``speed`` x real time (so
+  the offboard-loss failsafe, the fallback controller and auto-disarm still act),
+  until the next setpoint.
 
 HEARTBEAT goes out every wall second (and at once on an arm, disarm or mode change);
 everything else is scheduled in simulation time and stamped with it.
@@ -281,8 +283,11 @@ class Bridge:
         now = time.monotonic()
         pacer.anchor(now, self.t_s)
         self._pacer = pacer
-        self._last_sp_wall = -math.inf
-        self._free_running = True
+        self._last_sp_wall = now
+        # lockstep: time stands still until the first setpoint (a deterministic start);
+        # the state at t = 0 is repeated every lockstep timeout for a late companion
+        self._free_running = not o.lockstep
+        self._lockstep_started = False
         next_hb = now
         fds = {link.ep.fileno(): link for link in self.links}
         while not should_stop():
@@ -300,9 +305,9 @@ class Bridge:
                 readable = []
             for fd in readable:
                 link = fds[fd]
-                for msg in link.ep.receive():
+                for msg, addr in link.ep.receive():
                     try:
-                        self._handle(link, msg)
+                        self._handle(link, msg, addr)
                     except (ValueError, TypeError, OverflowError, KeyError) as exc:
                         # a field combination the handler did not expect: drop, count, tell once
                         self.stats["rx_handler_errors"] += 1
@@ -315,6 +320,10 @@ class Bridge:
                     next_hb = next_hb + HEARTBEAT_PERIOD_S if now - next_hb < HEARTBEAT_PERIOD_S else now + HEARTBEAT_PERIOD_S
             if o.lockstep and not self._free_running:
                 if now - self._last_sp_wall < o.lockstep_timeout_s:
+                    continue
+                if not self._lockstep_started:
+                    self._last_sp_wall = now
+                    self._send_telemetry(self.links[0], "ODOMETRY")
                     continue
                 self._free_running = True
                 pacer.anchor(now, self.t_s)
@@ -438,13 +447,20 @@ class Bridge:
             return False
         return True
 
-    def _handle(self, link: _Link, msg) -> None:
+    def _handle(self, link: _Link, msg, addr=None) -> bool:
+        """Act on one valid message; False if it was not for us (own id echoed, another system)."""
         if msg.get_srcSystem() == self.opt.sysid and msg.get_srcComponent() == self.opt.compid:
             self.stats["rx_own_sysid"] += 1
-            return
+            return False
         if not self._addressed_to_us(msg):
             self.stats["rx_other_system"] += 1
-            return
+            return False
+        if addr is not None:
+            link.ep.heard(addr)           # before answering, so the answer reaches it
+        self._dispatch(link, msg)
+        return True
+
+    def _dispatch(self, link: _Link, msg) -> None:
         t = msg.get_type()
         if t == "SET_ACTUATOR_CONTROL_TARGET":
             self._on_setpoint(msg)
@@ -503,6 +519,7 @@ class Bridge:
         if self.opt.lockstep:
             self._last_sp_wall = time.monotonic()
             self._free_running = False
+            self._lockstep_started = True
             self.stats["lockstep_ticks"] += 1
             self._tick()
 

@@ -3,9 +3,14 @@
 URLs (the pymavlink spellings, with or without ``//``):
 
 * ``udpout:HOST:PORT``: bind an ephemeral local port and send to HOST:PORT (how PX4
-  SITL talks to 14540/14550). Whoever then sends valid MAVLink to the local port
-  becomes the peer ("answer whoever speaks").
-* ``udpin:HOST:PORT``: bind HOST:PORT and send to whoever spoke last (nothing before).
+  SITL talks to 14540/14550).
+* ``udpin:HOST:PORT``: bind HOST:PORT; nothing is sent before someone speaks.
+
+On both, every address that sent a valid message addressed to this system (the
+caller decides, :meth:`UdpEndpoint.heard`) in the last ``PEER_TIMEOUT_S`` also gets
+everything ("answer whoever speaks"); a udpin link keeps its last peer even when it
+falls silent. Traffic from an address that never sent anything for us (junk, other
+systems) never redirects the link.
 
 Each datagram is parsed on its own (a truncated datagram never corrupts the next one).
 Counters: ``rx_datagrams``, ``rx_msgs``, ``rx_bad_crc``, ``rx_unknown_id``,
@@ -18,6 +23,7 @@ impossible on UDP, so this stays 0 unless a caller feeds bytes directly),
 from __future__ import annotations
 
 import socket
+import time
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -25,6 +31,8 @@ from pymavlink.dialects.v20 import common as mavlink
 __all__ = ["LinkURL", "parse_url", "UdpEndpoint"]
 
 MAX_DATAGRAM = 65535
+PEER_TIMEOUT_S = 10.0
+MAX_PEERS = 8
 
 
 @dataclass(frozen=True)
@@ -83,8 +91,11 @@ class UdpEndpoint:
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self.sock: socket.socket | None = None
-        self.peer: tuple[str, int] | None = None
+        self.peer: tuple[str, int] | None = None        # the configured udpout destination
+        self.peers: dict[tuple[str, int], float] = {}   # address -> wall time last heard
         self.stats = {k: 0 for k in self.COUNTERS}
+        self._dest_cache: list = []
+        self._dest_cache_t: float | None = None
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -154,10 +165,7 @@ class UdpEndpoint:
         return good
 
     def receive(self, max_datagrams: int = 512) -> list:
-        """Read up to ``max_datagrams`` waiting datagrams; returns the valid messages.
-
-        A valid message from a new address makes that address the peer.
-        """
+        """Read up to ``max_datagrams`` waiting datagrams; returns ``(message, address)`` pairs."""
         out = []
         if self.sock is None:
             return out
@@ -168,24 +176,48 @@ class UdpEndpoint:
                 break
             except OSError:           # e.g. ICMP port unreachable reported on Linux
                 continue
-            msgs = self.parse_datagram(data)
-            if msgs and addr != self.peer:
-                self.peer = addr
-                self.stats["peer_changes"] += 1
-            out.extend(msgs)
+            out.extend((m, addr) for m in self.parse_datagram(data))
+        return out
+
+    def heard(self, addr: tuple[str, int], now_s: float | None = None) -> None:
+        """Record that ``addr`` sent a valid message for us: it receives our traffic from now on."""
+        now_s = time.monotonic() if now_s is None else now_s
+        if addr not in self.peers:
+            self._dest_cache_t = None
+            self.stats["peer_changes"] += 1
+            if len(self.peers) >= MAX_PEERS:
+                del self.peers[min(self.peers, key=self.peers.get)]
+        self.peers[addr] = now_s
+
+    def destinations(self, now_s: float | None = None) -> list[tuple[str, int]]:
+        """Where :meth:`send` goes now: the udpout peer and the addresses heard recently."""
+        now_s = time.monotonic() if now_s is None else now_s
+        out = [self.peer] if self.peer is not None else []
+        recent = [a for a, t in self.peers.items() if now_s - t <= PEER_TIMEOUT_S]
+        if not recent and self.peer is None and self.peers:      # udpin: keep the last one
+            recent = [max(self.peers, key=self.peers.get)]
+        out.extend(a for a in recent if a != self.peer)
         return out
 
     # ------------------------------------------------------------ send
     def send(self, msg) -> bool:
-        """Pack and send one message to the peer; False if there is no peer or it failed."""
-        if self.sock is None or self.peer is None:
+        """Pack and send one message to every destination; False if there is none or all failed."""
+        if self.sock is None:
+            return False
+        if self._dest_cache_t is None or time.monotonic() - self._dest_cache_t > 0.1:
+            self._dest_cache = self.destinations()
+            self._dest_cache_t = time.monotonic()
+        if not self._dest_cache:
             return False
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        try:
-            self.sock.sendto(buf, self.peer)
-        except OSError:
-            self.stats["tx_errors"] += 1
-            return False
-        self.stats["tx_msgs"] += 1
-        return True
+        ok = False
+        for addr in self._dest_cache:
+            try:
+                self.sock.sendto(buf, addr)
+                ok = True
+            except OSError:
+                self.stats["tx_errors"] += 1
+        if ok:
+            self.stats["tx_msgs"] += 1
+        return ok
