@@ -178,6 +178,7 @@ class FlightMachine:
         self._exit_after_disarm = EXIT_OK
         self._exit_reason = "mission complete"
         self._texts: deque = deque(maxlen=8)
+        self._reference_done = False
 
     # ------------------------------------------------------------------ helpers
     def _enter(self, phase: str, now_s: float, output: Optional[str] = None) -> None:
@@ -248,7 +249,11 @@ class FlightMachine:
             acts += self._finish(EXIT_REFUSED, "autopilot disarmed before OFFBOARD "
                                  f"({self._reasons(now_s) or 'no reason given'})", "error")
         elif self.airborne_phase:
-            if not hb.armed:
+            if not hb.armed and self._reference_done:
+                acts += self._finish(EXIT_OK, "autopilot disarmed after landing ("
+                                     + ("mission complete" if self.phase == "mission" else "landed after interrupt")
+                                     + ")")
+            elif not hb.armed:
                 acts += self._finish(EXIT_TAKEN_OVER, "autopilot disarmed during the flight", "critical")
             elif not hb.offboard:
                 acts += self._finish(EXIT_TAKEN_OVER, f"autopilot left OFFBOARD (now {hb.mode})", "critical")
@@ -338,6 +343,12 @@ class FlightMachine:
             return [Report("arming"), self._command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), "arming", now_s)]
         return []
 
+    def on_reference_done(self, now_s: float) -> None:
+        """The landing reference has reached the ground point (the vehicle may still settle):
+        from now on an autopilot disarm (its land detector) ends the flight normally."""
+        if self.airborne_phase:
+            self._reference_done = True
+
     def on_mission_done(self, now_s: float) -> list:
         """The reference is finished and the vehicle is on the ground."""
         if not self.airborne_phase or self.finished:
@@ -360,6 +371,7 @@ class FlightMachine:
         if self.phase in ("arming", "offboard"):
             return self._disarm(now_s, EXIT_OK, "interrupted before take-off")
         if self.phase == "mission":
+            self._reference_done = False
             self._enter("landing", now_s, "control")
             return [Report("interrupted: landing", "warning")]
         return []
@@ -368,8 +380,8 @@ class FlightMachine:
         """No autopilot HEARTBEAT for the timeout: stop the setpoints and finish."""
         if self.finished or self.phase in ("idle", "connect"):
             return []
-        if self.phase == "failsafe":  # the feed went first; that is the cause to report
-            return self._finish(EXIT_STATE_LOST, "state feed lost, then the autopilot heartbeat: "
+        if self.phase == "failsafe":  # the feed went first, then the autopilot itself
+            return self._finish(EXIT_HEARTBEAT_LOST, "state feed lost, then the autopilot heartbeat: "
                                 f"{self.cfg.safety.failsafe_mode.upper()} requested, no answer", "critical")
         return self._finish(EXIT_HEARTBEAT_LOST, "autopilot heartbeat lost: setpoints stopped",
                             "critical")

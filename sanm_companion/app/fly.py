@@ -49,6 +49,7 @@ __all__ = ["FlyOptions", "FlyDaemon", "add_arguments", "run", "options_from_args
 DEFAULT_CONNECT = "udpin:0.0.0.0:14540"
 DEFAULT_MISSION = "figure8_wind"
 NAMED_VALUE_PERIOD_S = 0.5
+HOLD_RESEND_PERIOD_S = 0.1
 
 
 @dataclass
@@ -154,6 +155,7 @@ class FlyDaemon:
         self._last_cmd = np.zeros(len(mission.nominal.rotors))
         self._last_t_us = 0
         self._last_send_wall = -math.inf
+        self._pending_sp = None  # (t_us, command) of the newest state, sent after the drain
         self._stale_reported = False
         self._t_prev_step = None
         self._hold_since = math.nan
@@ -165,7 +167,7 @@ class FlyDaemon:
         self._stream_n0 = 0
         self._start_wall = math.nan
         self.counts = {"steps": 0, "skipped_input": 0, "resent": 0, "fallbacks": 0,
-                       "output_refused": 0}
+                       "output_refused": 0, "superseded": 0}
         self.track = _Track()
         self.result_code: Optional[int] = None
         self.result_reason = ""
@@ -237,6 +239,11 @@ class FlyDaemon:
             elif isinstance(a, fl.Finish):
                 self.result_code, self.result_reason = a.code, a.reason
 
+    def _queue(self, t_us: int, u) -> None:
+        if self._pending_sp is not None:
+            self.counts["superseded"] += 1
+        self._pending_sp = (t_us, np.array(u, dtype=float))
+
     def _send_cmd(self, t_us: int, u, now: float) -> None:
         from sanm_companion.mavlink.codec import CodecError
 
@@ -284,19 +291,27 @@ class FlyDaemon:
                 self._on_interrupt(now)
             if self.result_code is not None:
                 break
-            for msg in self.link.receive():
-                self._dispatch(msg, now)
-                if self.result_code is not None:
-                    break
+            # drain: every message is handled (one controller step per state), then only the
+            # setpoint of the newest state goes out (latest wins: answering an older state
+            # is obsolete in real time, and in lockstep it would keep an extra setpoint
+            # circulating, i.e. an extra period of delay)
+            batch = self.link.receive()
+            while batch and self.result_code is None:
+                for msg in batch:
+                    self._dispatch(msg, now)
+                    if self.result_code is not None:
+                        break
+                batch = self.link.receive() if self.result_code is None else []
+            if self._pending_sp is not None:
+                if self.result_code is None and self.machine.output != "none":
+                    self._send_cmd(*self._pending_sp, now)
+                self._pending_sp = None
             if self.result_code is None:
                 self._periodic(self.clock())
         return self.result_code
 
     def _timeout(self, now: float) -> float:
-        t = min(self._hb_next - now, 0.05)
-        if self.machine.output != "none":
-            t = min(t, self._last_send_wall + 2.0 * self.period_s - now)
-        return max(0.0, t)
+        return max(0.0, min(self._hb_next - now, 0.02))
 
     def _dispatch(self, msg, now: float) -> None:
         from sanm_companion.mavlink import codec
@@ -341,22 +356,23 @@ class FlyDaemon:
         if m.output == "none":
             return
         # the state feed: fresh, stale (hold the last safe command), or lost
-        if m.phase not in ("stream", "connect"):
+        if m.phase not in ("stream", "connect", "idle"):
             last = self.source.last_wall_s if math.isfinite(self.source.last_wall_s) else self._start_wall
             verdict = sf.state_verdict(now, last, self.opt.flight.safety)
             if verdict == sf.LOST:
                 self._do(m.on_state_lost(now), now)
                 if m.output == "none" or self.result_code is not None:
                     return
-            elif verdict == sf.STALE and not self._stale_reported:
-                self._stale_reported = True
-                self._status(f"state feed stale ({now - last:.2f} s): holding the last command", "warning")
-        if now - self._last_send_wall >= 2.0 * self.period_s:
-            # no state since the last setpoint: re-send it (keeps an offboard feed alive,
-            # holds the last safe command while stale, and restarts a lockstep vehicle
-            # whose state message was lost)
-            self.counts["resent"] += 1
-            self._send_cmd(self._last_t_us, self._output_cmd(), now)
+            elif verdict == sf.STALE:
+                if not self._stale_reported:
+                    self._stale_reported = True
+                    self._status(f"state feed stale ({now - last:.2f} s): holding the last command", "warning")
+                if now - self._last_send_wall >= HOLD_RESEND_PERIOD_S:
+                    # hold: re-send the last safe command at 10 Hz (keeps the autopilot's
+                    # offboard feed alive, > 2 Hz; also restarts a lockstep vehicle whose
+                    # state message was lost) with the time_usec of the state it answered
+                    self.counts["resent"] += 1
+                    self._send_cmd(self._last_t_us, self._output_cmd(), now)
 
     def _output_cmd(self) -> np.ndarray:
         if self.machine.output == "control":
@@ -380,7 +396,7 @@ class FlyDaemon:
             return
         if m.output in ("neutral", "idle"):
             self._last_t_us = t_us
-            self._send_cmd(t_us, np.zeros_like(self._last_cmd), now)
+            self._queue(t_us, np.zeros_like(self._last_cmd))
             return
         self._control(state, t_us, now)
 
@@ -437,7 +453,7 @@ class FlyDaemon:
             # duplicated / out-of-order / non-finite state: skip, count, keep the last command
             self.counts["skipped_input"] += 1
             self._last_t_us = t_us
-            self._send_cmd(t_us, self._output_cmd(), now)
+            self._queue(t_us, self._output_cmd())
             return
         except ControlOutputError as exc:
             fault = f"{self.controller_name}: {exc}"
@@ -446,13 +462,13 @@ class FlyDaemon:
             cst, out, est = self._fall_back(fault, state, ref)
             if out is None:  # even the baseline refused: keep the last command
                 self._last_t_us = t_us
-                self._send_cmd(t_us, self._output_cmd(), now)
+                self._queue(t_us, self._output_cmd())
                 return
         self.cst = cst
         self.counts["steps"] += 1
         self._last_cmd = np.asarray(out.motor_cmd, dtype=float)
         self._last_t_us = t_us
-        self._send_cmd(t_us, self._last_cmd, now)
+        self._queue(t_us, self._last_cmd)
         self._telemetry(state, ref, out, est, sub, PHASE_CODES)
         self._after_step(state, sub, t_rel, out, now)
 
@@ -525,6 +541,7 @@ class FlyDaemon:
         if sub == "hold":
             if not math.isfinite(self._hold_since):
                 self._hold_since = state.t_s
+                self.machine.on_reference_done(now)
             g = self._ground_ned_m
             on_ground = (abs(float(state.x_ned_m[2]) - float(g[2])) <= self.opt.landed_tol_m
                          and float(np.linalg.norm(state.v_ned_m_s)) <= self.opt.landed_speed_m_s)

@@ -184,9 +184,17 @@ def test_mode_names_and_params():
     assert set(fl.EXIT_CODES) == set(range(9))
 
 
-def test_heartbeat_lost_while_waiting_in_failsafe_reports_the_state_loss():
+def test_heartbeat_lost_while_waiting_in_failsafe_exits_3_naming_both():
     m = fl.FlightMachine()
     to_mission(m)
     m.on_state_lost(7.0)
     f = finish(m.on_heartbeat_lost(10.0))
-    assert f.code == fl.EXIT_STATE_LOST and "heartbeat" in f.reason
+    assert f.code == fl.EXIT_HEARTBEAT_LOST and "state feed lost" in f.reason and "heartbeat" in f.reason
+
+
+def test_autopilot_disarm_after_the_landing_reference_is_a_normal_end():
+    m = fl.FlightMachine()
+    to_mission(m)
+    m.on_reference_done(20.0)
+    f = finish(m.on_heartbeat(hb(armed=False, **OFFB), 20.5))
+    assert f.code == fl.EXIT_OK and "after landing" in f.reason
