@@ -17,7 +17,15 @@ with ``k_x = m k_p``, ``k_v = m k_d``, ``k_R = J_jj k_R_s2``, ``k_Omega = J_jj k
 
 Geometric-integral (after Goodarzi & Lee 2015): adds ``-m k_i_x int(e_x)`` to F_d and
 ``-J_jj k_i_R int(e_Omega + c_R e_R)`` to M, each integrator clamped to its limit and
-frozen while the allocation saturates on that axis (anti-windup).
+frozen while the allocation saturates on that axis (anti-windup). Its model of the
+acceleration (used for dF_d/dt) includes the integrator's disturbance estimate
+``k_i_x int(e_x)``, as SANM's includes phi_x_bar.
+
+Both use the model-predicted acceleration error ``e_a = g e3 - (f/m) R e3 (+ estimate)
+- xdd_d`` for dF_d/dt, as Lee 2010 does. Under an unmodelled steady force the plain
+geometric controller's prediction is biased (it predicts an acceleration that is not
+there), so its Omega_c carries a spurious rate; that is a property of the baseline as
+published and is kept.
 """
 
 from __future__ import annotations
@@ -106,13 +114,18 @@ class GeometricController:
         e_v = meas.v_ned_m_s - ref.v_ned_m_s
         F = -self.k_x * e_x - self.k_v * e_v - m * g * _E3 + m * ref.a_ned_m_s2
         F_dot_i = np.zeros(3)
+        phi_est = np.zeros(3)
         if self.integral:
             F = F - self.k_i_x * st.int_x_m_s
             F_dot_i = -self.k_i_x * e_x
+            # the integrator is this controller's estimate of the disturbance
+            # acceleration (at steady state m k_i int(e_x) balances it); its model of the
+            # acceleration includes it, as SANM's includes phi_x_bar
+            phi_est = (self.k_i_x / m) * st.int_x_m_s
         Re3 = R @ _E3
         f = -float(F @ Re3)
         # model-predicted acceleration error and its derivative (Lee 2010)
-        e_a = g * _E3 - (f / m) * Re3 - ref.a_ned_m_s2
+        e_a = g * _E3 - (f / m) * Re3 + phi_est - ref.a_ned_m_s2
         e_j = -(f / m) * (R @ hat(Om) @ _E3) - ref.j_ned_m_s3
         F_dot = -self.k_x * e_v - self.k_v * e_a + m * ref.j_ned_m_s3 + F_dot_i
         F_ddot = -self.k_x * e_a - self.k_v * e_j + m * ref.s_ned_m_s4
