@@ -270,58 +270,68 @@ class SanmController:
         if dt > 0.0:
             self._update(new, st, dt, ex, ev, eR, eOm, F, M, f, res, hx, hR, Wx, WR)
         self.last_phi = (phix, phiR)
-        out = ControlOutput(res.motor_cmd, np.array(F), np.array(M), f, res.f_N, res.M_frd_Nm, res.saturated,
-                            np.array(Rc), np.array(Oc), np.array(ex), np.array(ev), np.array(eR), np.array(eOm))
+        # one array, sliced into the output's vectors (views; cheaper than 8 arrays)
+        buf = np.array((*F, *M, *Oc, *ex, *ev, *eR, *eOm, *c0, *c1, *c2))
+        out = ControlOutput(res.motor_cmd, buf[0:3], buf[3:6], f, res.f_N, res.M_frd_Nm, res.saturated,
+                            buf[21:30].reshape(3, 3), buf[6:9], buf[9:12], buf[12:15], buf[15:18], buf[18:21])
         return new, out
 
     @staticmethod
     def _features(a, b, scale, centres, inv2b2):
-        """RBF activations for the three axes' inputs (a[j], b[j]); lists (3, l)."""
+        """RBF activations h_k for the three axes' scaled inputs (a[j], b[j]); lists (3, l)."""
         sa, sb = scale
-        out = []
-        for j in (0, 1, 2):
-            xa = a[j] * sa
-            xb = b[j] * sb
-            out.append([_exp(-((xa - ca) * (xa - ca) + (xb - cb) * (xb - cb)) * ib)
-                        for (ca, cb), ib in zip(centres, inv2b2)])
-        return out
+        return [[_exp(-((xa - ca) * (xa - ca) + (xb - cb) * (xb - cb)) * ib) for (ca, cb), ib in zip(centres, inv2b2)]
+                for xa, xb in ((a[0] * sa, b[0] * sb), (a[1] * sa, b[1] * sb), (a[2] * sa, b[2] * sb))]
 
     def _update(self, new, st, dt, ex, ev, eR, eOm, F, M, f, res, hx, hR, Wx, WR) -> None:
         """Discrete adaptive laws (explicit Euler, measured dt) with projection and anti-windup."""
         s = self.cfg.sanm
-        mask = self.mask
+        mask_m, mask_J = self.mask.mass, self.mask.inertia
         thrust_ok = abs(res.f_N - f) <= 1e-6 * max(1.0, abs(f))
-        M_ach = res.M_frd_Nm.tolist()
-        moment_ok = [abs(M_ach[j] - M[j]) <= 1e-6 + 1e-3 * abs(M[j]) for j in range(3)]
-        # E_xj^T P_j B and (e_Omega + c_R e_R)[j]
-        sx = [self.p12[j] * ex[j] + self.p22[j] * ev[j] for j in range(3)]
-        sR = [eOm[j] + self.c_R * eR[j] for j in range(3)]
+        Ma0, Ma1, Ma2 = res.M_frd_Nm.tolist()
+        moment_ok = (abs(Ma0 - M[0]) <= 1e-6 + 1e-3 * abs(M[0]), abs(Ma1 - M[1]) <= 1e-6 + 1e-3 * abs(M[1]),
+                     abs(Ma2 - M[2]) <= 1e-6 + 1e-3 * abs(M[2]))
+        p12, p22, c_R = self.p12, self.p22, self.c_R
+        # E_xj^T P_j B = p12 e_x[j] + p22 e_v[j]   and   (e_Omega + c_R e_R)[j]
+        sx = (p12[0] * ex[0] + p22[0] * ev[0], p12[1] * ex[1] + p22[1] * ev[1], p12[2] * ex[2] + p22[2] * ev[2])
+        sR = (eOm[0] + c_R * eR[0], eOm[1] + c_R * eR[1], eOm[2] + c_R * eR[2])
 
-        inv_m = st.inv_m_bar.tolist()
-        inv_J = st.inv_J_bar.tolist()
-        for j in range(3):
-            if mask.mass[j] and thrust_ok:
-                sm = sx[j] * F[j]
-                if sm > 0.0 or inv_m[j] > self.inv_m_max:       # m_bar < m_max
-                    inv_m[j] += dt * sm / s.eta_m
-                else:                                            # s <= 0 and m_bar >= m_max
-                    inv_m[j] += dt * s.s_m / s.eta_m
-                # m_min <= m_bar (projection); m_bar <= 2 m_max as a hard backstop for one
-                # large step (the bound case above is what keeps m_bar near m_max)
-                inv_m[j] = min(max(inv_m[j], 0.5 * self.inv_m_max), self.inv_m_min)
-            if mask.inertia[j] and moment_ok[j]:
-                sj = sR[j] * M[j]
-                if sj > 0.0 or inv_J[j] > self.inv_J_max[j]:
-                    inv_J[j] += dt * sj / s.eta_J
-                else:
-                    inv_J[j] += dt * s.s_J / s.eta_J
-                inv_J[j] = min(max(inv_J[j], 0.5 * self.inv_J_max[j]), self.inv_J_min[j])
-        new.inv_m_bar = np.array(inv_m)
-        new.inv_J_bar = np.array(inv_J)
+        if thrust_ok and (mask_m[0] or mask_m[1] or mask_m[2]):
+            inv_m = st.inv_m_bar.tolist()
+            k_main, k_bound = dt / s.eta_m, dt * s.s_m / s.eta_m
+            lo, hi, inv_max = 0.5 * self.inv_m_max, self.inv_m_min, self.inv_m_max
+            for j in (0, 1, 2):
+                if mask_m[j]:
+                    sm = sx[j] * F[j]
+                    if sm > 0.0 or inv_m[j] > inv_max:     # case 1, 2 (m_bar < m_max)
+                        v = inv_m[j] + k_main * sm
+                    else:                                  # case 3: s <= 0, m_bar >= m_max
+                        v = inv_m[j] + k_bound
+                    # m_min <= m_bar (projection); m_bar <= 2 m_max as a hard backstop for
+                    # one large step (case 3 is what keeps m_bar near m_max)
+                    inv_m[j] = hi if v > hi else (lo if v < lo else v)
+            new.inv_m_bar = np.array(inv_m)
+        if (mask_J[0] and moment_ok[0]) or (mask_J[1] and moment_ok[1]) or (mask_J[2] and moment_ok[2]):
+            inv_J = st.inv_J_bar.tolist()
+            k_main, k_bound = dt / s.eta_J, dt * s.s_J / s.eta_J
+            for j in (0, 1, 2):
+                if mask_J[j] and moment_ok[j]:
+                    sj = sR[j] * M[j]
+                    if sj > 0.0 or inv_J[j] > self.inv_J_max[j]:
+                        v = inv_J[j] + k_main * sj
+                    else:
+                        v = inv_J[j] + k_bound
+                    lo, hi = 0.5 * self.inv_J_max[j], self.inv_J_min[j]
+                    inv_J[j] = hi if v > hi else (lo if v < lo else v)
+            new.inv_J_bar = np.array(inv_J)
 
-        rx, rR = s.r_w_x, s.r_w_R
+        gx, gR = self._gx, self._gR
         if thrust_ok:
-            new.W_x = np.array([_project_row(Wx[j], self._gx[j] * sx[j] * dt, hx[j], rx) for j in (0, 1, 2)])
-        new_WR = [_project_row(WR[j], self._gR[j] * sR[j] * dt, hR[j], rR) if moment_ok[j] else WR[j]
-                  for j in (0, 1, 2)]
-        new.W_R = np.array(new_WR)
+            rx = s.r_w_x
+            new.W_x = np.array((_project_row(Wx[0], gx[0] * sx[0] * dt, hx[0], rx),
+                                _project_row(Wx[1], gx[1] * sx[1] * dt, hx[1], rx),
+                                _project_row(Wx[2], gx[2] * sx[2] * dt, hx[2], rx)))
+        rR = s.r_w_R
+        new.W_R = np.array((_project_row(WR[0], gR[0] * sR[0] * dt, hR[0], rR) if moment_ok[0] else WR[0],
+                            _project_row(WR[1], gR[1] * sR[1] * dt, hR[1], rR) if moment_ok[1] else WR[1],
+                            _project_row(WR[2], gR[2] * sR[2] * dt, hR[2], rR) if moment_ok[2] else WR[2]))
