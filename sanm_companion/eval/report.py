@@ -39,6 +39,13 @@ def _mean(xs) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
+def _g(x) -> str:
+    """A length in m: 4 decimals, or 3 significant digits below 1 mm."""
+    if not _finite(x):
+        return "n/a"
+    return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.3g}"
+
+
 def _ratio(a, b) -> float | None:
     if _finite(a) and _finite(b) and b > 0:
         return float(a) / float(b)
@@ -101,16 +108,22 @@ def summarize(suite, results: list[dict]) -> dict:
     gi = {"disturbance": mean_ratio(dist, "sanm", "geometric-integral"),
           "all": mean_ratio(list(suite.scenario_names), "sanm", "geometric-integral")}
 
-    conv: dict[str, Any] = {}
-    eps_n = []
-    for r in results:
-        if r["kind"] != "convergence":
-            continue
-        conv[r["controller"]] = {k: r.get(k) for k in ("status", "error", "neurons", "fit", "rmse_pos_m",
-                                                       "max_pos_err_m", "diverged", "diverged_reason")}
-        if r["status"] == "ok" and r.get("fit") and r["controller"].startswith("sanm-n"):
-            eps_n.append((r["neurons"], r["fit"]["epsilon"], r["fit"]["beta"]))
-    eps_n.sort()
+    from sanm_companion.eval.variants import parse_variant
+
+    conv: dict[str, dict[str, Any]] = {}
+    eps_by: dict[str, list] = {}
+    for c in suite.convergence:
+        conv[c.scenario_name] = {}
+        eps_n = []
+        for r in results:
+            if r["kind"] != "convergence" or r.get("name") != c.scenario_name:
+                continue
+            conv[c.scenario_name][r["controller"]] = {
+                k: r.get(k) for k in ("status", "error", "neurons", "fit", "rmse_pos_m", "max_pos_err_m",
+                                      "diverged", "diverged_reason")}
+            if r["status"] == "ok" and r.get("fit") and parse_variant(r["controller"]).neurons is not None:
+                eps_n.append((r["neurons"], r["fit"]["epsilon"], r["fit"]["beta"]))
+        eps_by[c.scenario_name] = sorted(eps_n)
     long = [r for r in results if r["kind"] == "long"]
 
     targets = []
@@ -137,15 +150,18 @@ def summarize(suite, results: list[dict]) -> dict:
     n_err = sum(1 for r in results if r.get("status") != "ok")
     targets.append({"target": "no divergence", "met": n_div == 0 and n_err == 0,
                     "detail": f"{n_div} diverged, {n_err} failed of {len(results)} runs"})
-    if len(eps_n) >= 2:
+    for cname, eps_n in eps_by.items():
+        if len(eps_n) < 2:
+            continue
         eps = [e for _, e, _ in eps_n]
         falling = all(b <= a for a, b in zip(eps, eps[1:]))
-        targets.append({"target": "epsilon falls as neurons increase", "met": falling,
-                        "detail": ", ".join(f"n={n}: {e:.4g} m" for n, e, _ in eps_n)})
+        targets.append({"target": f"epsilon falls as neurons increase ({cname})", "met": falling,
+                        "detail": ", ".join(f"n={n}: {_g(e)} m" for n, e, _ in eps_n)})
     return {
         "scenarios": scen, "reference": ref, "mean_ratio_sanm_gi": gi,
-        "convergence": conv, "epsilon_vs_neurons": [{"neurons": n, "epsilon_m": e, "beta_1_s": b}
-                                                    for n, e, b in eps_n],
+        "convergence": conv,
+        "epsilon_vs_neurons": {k: [{"neurons": n, "epsilon_m": e, "beta_1_s": b} for n, e, b in v]
+                               for k, v in eps_by.items()},
         "long": long, "targets": targets,
         "counts": {"runs": len(results), "diverged": n_div, "errors": n_err},
     }
@@ -170,10 +186,11 @@ def suite_info(suite) -> dict:
             "disturbance_scenarios": list(suite.disturbance_scenarios),
             "controllers": [v.name for v in suite.controllers], "seeds": list(suite.seeds),
             "seed_mode": suite.seed_mode, "duration_s": suite.duration_s, "reference": suite.reference}
-    if suite.convergence is not None:
-        c = suite.convergence
-        info["convergence"] = {"scenario": c.scenario_name, "controllers": [v.name for v in c.controllers],
-                               "step_time_s": c.step_time_s, "duration_s": c.duration_s}
+    info["convergence"] = [{"scenario": c.scenario_name, "file": None if c.scenario is None else str(c.scenario),
+                            "inline": c.scenario_data is not None,
+                            "controllers": [v.name for v in c.controllers],
+                            "step_time_s": c.step_time_s, "duration_s": c.duration_s}
+                           for c in suite.convergence]
     return info
 
 
@@ -209,7 +226,7 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
         cells = []
         for v in variants:
             s = summary["scenarios"][n][v]
-            c = _f(s["rmse_pos_m"])
+            c = _g(s["rmse_pos_m"])
             if s["diverged"] or s["errors"]:
                 c += f" ({s['diverged']} div, {s['errors']} err)"
             elif s["ratio_rmse_to_ref"] is not None and v != ref:
@@ -225,10 +242,10 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
               "|---|---:|---:|---:|---:|---:|---:|"]
         for v in variants:
             s = summary["scenarios"][n][v]
-            rm = _f(s["rmse_pos_m"])
+            rm = _g(s["rmse_pos_m"])
             if _finite(s["rmse_pos_m_min"]) and s["rmse_pos_m_max"] - s["rmse_pos_m_min"] > 5e-5:
                 rm += f" [{s['rmse_pos_m_min']:.4f}, {s['rmse_pos_m_max']:.4f}]"
-            L.append(f"| {v} | {rm} | {_f(s['max_pos_err_m'])} | {_f(s['ratio_rmse_to_ref'], '.3f')} | "
+            L.append(f"| {v} | {rm} | {_g(s['max_pos_err_m'])} | {_f(s['ratio_rmse_to_ref'], '.3f')} | "
                      f"{_f(s['ratio_max_to_ref'], '.3f')} | {_f(s['rmse_att_deg'], '.2f')} | "
                      f"{s['diverged']}/{s['runs']}" + (f" ({s['errors']} failed)" if s["errors"] else "") + " |")
         L.append("")
@@ -241,22 +258,24 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
               "| scenario | sanm / geometric-integral |", "|---|---:|"]
         L += [f"| {n} | {_f(r, '.3f')} |" for n, r in gi["all"]["per_scenario"].items()]
         L.append("")
-    if summary["convergence"]:
-        c = suite.convergence
+    for c in suite.convergence:
         L += [f"## Convergence after the step ({c.scenario_name}, step at {c.step_time_s:g} s, "
               f"{c.duration_s:g} s flown)", "",
               "Envelope `env(t) = max_{s>=t} |e_x|(s)` from the peak after the step, fitted to "
               "`alpha e^(-beta (t - t_peak)) + epsilon` (least squares, alpha, epsilon >= 0).", "",
               "| controller | neurons | peak m | t_peak s | alpha m | beta 1/s | epsilon m | fit residual m |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for v, r in summary["convergence"].items():
+        for v, r in summary["convergence"].get(c.scenario_name, {}).items():
             f = r.get("fit") or {}
             if r["status"] != "ok":
                 L.append(f"| {v} | | failed: {r.get('error')} | | | | | |")
                 continue
-            L.append(f"| {v} | {r.get('neurons') or ''} | {_f(f.get('peak'))} | {_f(f.get('t0_s'), '.2f')} | "
-                     f"{_f(f.get('alpha'))} | {_f(f.get('beta'), '.3f')} | {_f(f.get('epsilon'), '.5f')} | "
-                     f"{_f(f.get('rms_residual'), '.5f')} |")
+            if r.get("diverged"):
+                L.append(f"| {v} | | diverged: {r.get('diverged_reason')} | | | | | |")
+                continue
+            L.append(f"| {v} | {r.get('neurons') or '-'} | {_g(f.get('peak'))} | {_f(f.get('t0_s'), '.2f')} | "
+                     f"{_g(f.get('alpha'))} | {_f(f.get('beta'), '.3f')} | {_g(f.get('epsilon'))} | "
+                     f"{_g(f.get('rms_residual'))} |")
         L.append("")
     if summary["long"]:
         L += ["## Long run", "",
@@ -313,23 +332,29 @@ def write_charts(out_dir: Path, suite, summary: dict, results: list[dict]) -> li
     fig.savefig(Path(out_dir) / "rmse.png", dpi=110)
     plt.close(fig)
     names.append("rmse.png")
-    conv = [r for r in results if r["kind"] == "convergence" and r["status"] == "ok" and r.get("series")]
-    if conv:
-        fig, ax = plt.subplots(figsize=(8, 4.5))
-        for i, r in enumerate(conv):
-            t = np.asarray(r["series"]["t_s"])
-            e = np.asarray(r["series"]["e_norm_m"])
-            ax.plot(t, e, color=cmap(i % 10), lw=1, label=r["controller"])
-            f = r["fit"]
-            tt = t[t >= f["t0_s"]]
-            ax.plot(tt, f["alpha"] * np.exp(-f["beta"] * (tt - f["t0_s"])) + f["epsilon"],
-                    color=cmap(i % 10), lw=1, ls="--")
-        ax.axvline(suite.convergence.step_time_s, color="k", lw=0.8, ls=":")
-        ax.set_xlabel("t, s")
-        ax.set_ylabel("|e_x|, m")
-        ax.set_title(f"{suite.convergence.scenario_name}: error (solid) and fitted envelope (dashed)")
-        ax.legend(fontsize=7, ncol=3)
-        ax.grid(alpha=0.3)
+    specs = [c for c in suite.convergence
+             if any(r["kind"] == "convergence" and r.get("name") == c.scenario_name and r["status"] == "ok"
+                    and r.get("series") for r in results)]
+    if specs:
+        fig, axes = plt.subplots(len(specs), 1, figsize=(8, 4.2 * len(specs)), squeeze=False)
+        for ax, c in zip(axes[:, 0], specs):
+            conv = [r for r in results if r["kind"] == "convergence" and r.get("name") == c.scenario_name
+                    and r["status"] == "ok" and r.get("series")]
+            for i, r in enumerate(conv):
+                t = np.asarray(r["series"]["t_s"])
+                e = np.asarray(r["series"]["e_norm_m"])
+                ax.plot(t, e, color=cmap(i % 10), lw=1, label=r["controller"])
+                f = r["fit"]
+                tt = t[t >= f["t0_s"]]
+                ax.plot(tt, f["alpha"] * np.exp(-f["beta"] * (tt - f["t0_s"])) + f["epsilon"],
+                        color=cmap(i % 10), lw=1, ls="--")
+            ax.axvline(c.step_time_s, color="k", lw=0.8, ls=":")
+            ax.set_xlabel("t, s")
+            ax.set_ylabel("|e_x|, m")
+            ax.set_yscale("log")
+            ax.set_title(f"{c.scenario_name}: error (solid) and fitted envelope (dashed)")
+            ax.legend(fontsize=7, ncol=3)
+            ax.grid(alpha=0.3, which="both")
         fig.tight_layout()
         fig.savefig(Path(out_dir) / "convergence.png", dpi=110)
         plt.close(fig)

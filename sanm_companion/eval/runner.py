@@ -52,13 +52,14 @@ class Job:
     scenario_data: dict | None = None
     scenario_file: str = ""
     noise: dict | None = None
+    name: str = ""
 
     @property
     def label(self) -> str:
         """Short text for the progress bar."""
         from pathlib import Path
 
-        where = Path(self.scenario).stem if self.scenario else "long"
+        where = self.name or (Path(self.scenario).stem if self.scenario else self.kind)
         return f"{self.kind}:{where}:{self.variant}" + ("" if self.seed is None else f":{self.seed}")
 
 
@@ -74,11 +75,12 @@ def build_jobs(suite, *, long: bool = False) -> list[Job]:
             jobs.append(Job("long", v.name, seed=L.seed, duration_s=L.duration_s,
                             scenario_data=L.scenario_data, scenario_file=L.scenario_file,
                             noise=dataclasses.asdict(L.noise)))
-    if suite.convergence is not None:
-        c = suite.convergence
+    for c in suite.convergence:
         for v in c.controllers:
-            jobs.append(Job("convergence", v.name, scenario=str(c.scenario), duration_s=c.duration_s,
-                            step_time_s=c.step_time_s))
+            jobs.append(Job("convergence", v.name, scenario="" if c.scenario is None else str(c.scenario),
+                            duration_s=c.duration_s, step_time_s=c.step_time_s,
+                            scenario_data=c.scenario_data, scenario_file=c.scenario_file,
+                            name=c.scenario_name))
     for path in suite.scenarios:
         base_seed = load_scenario(path).seed
         for v in suite.controllers:
@@ -92,7 +94,7 @@ def execute(job: Job) -> dict:
     """Fly one job (in whatever process calls it). Never raises: errors come back as
     ``{"status": "error", "error": ...}`` together with the job's identity."""
     head = {"kind": job.kind, "controller": job.variant, "seed": job.seed,
-            "scenario_file": job.scenario}
+            "scenario_file": job.scenario, "name": job.name}
     try:
         return {**head, "status": "ok", **_execute(job)}
     except Exception as exc:  # noqa: BLE001 - reported, not swallowed
@@ -120,15 +122,16 @@ def _execute(job: Job) -> dict:
         from sanm_companion.eval.loop import fly_recorded
         from sim_bridge.scenario import load_scenario
 
-        scn = load_scenario(job.scenario)
+        scn = _job_scenario(job, "convergence.scenario")
         rec = fly_recorded(scn, variant.law, variant.configure(scn.controller_config),
                            duration_s=job.duration_s)
         out = {"scenario": scn.name, "law": variant.law, "step_time_s": job.step_time_s,
                "sim_time_s": rec.sim_time_s, "diverged": rec.diverged,
                "diverged_reason": rec.diverged_reason,
                "rmse_pos_m": _num(rec.metrics.rmse_pos_m), "max_pos_err_m": _num(rec.metrics.max_pos_err_m)}
-        out["neurons"] = None if variant.law != "sanm" else \
-            variant.configure(scn.controller_config).sanm.network_x.neurons
+        ccfg = variant.configure(scn.controller_config)
+        nets = any(ccfg.sanm.slices.net_x) or any(ccfg.sanm.slices.net_R)
+        out["neurons"] = ccfg.sanm.network_x.neurons if variant.law == "sanm" and nets else None
         if rec.diverged:
             out["fit"] = None
             return out
@@ -140,16 +143,10 @@ def _execute(job: Job) -> dict:
                          "e_norm_m": norm[::every].round(6).tolist()}
         return out
     if job.kind == "long":
-        from pathlib import Path
-
-        from sanm_companion.config.validate import Table
         from sanm_companion.eval.loop import fly_recorded
         from sanm_companion.eval.suite import StateNoise
-        from sim_bridge.scenario import scenario_from_table
 
-        scn = scenario_from_table(Table(job.scenario_data, job.scenario_file, "long.scenario"),
-                                  Path(job.scenario_file))
-        scn = dataclasses.replace(scn, seed=int(job.seed))
+        scn = dataclasses.replace(_job_scenario(job, "long.scenario"), seed=int(job.seed))
         noise = StateNoise(**job.noise)
         rec = fly_recorded(scn, variant.law, variant.configure(scn.controller_config),
                            duration_s=job.duration_s, noise=noise, noise_seed=int(job.seed))
@@ -163,6 +160,18 @@ def _execute(job: Job) -> dict:
                 "max_abs_estimates": rec.max_abs_estimates, "min_estimates": rec.min_estimates,
                 "final_estimates": rec.final_estimates}
     raise ValueError(f"unknown job kind {job.kind!r}")
+
+
+def _job_scenario(job: Job, prefix: str):
+    """The job's scenario: a file, or an inline table of the suite file."""
+    from pathlib import Path
+
+    from sanm_companion.config.validate import Table
+    from sim_bridge.scenario import load_scenario, scenario_from_table
+
+    if job.scenario_data is not None:
+        return scenario_from_table(Table(job.scenario_data, job.scenario_file, prefix), Path(job.scenario_file))
+    return load_scenario(job.scenario)
 
 
 def _num(x):

@@ -11,8 +11,8 @@
     duration_s = 10.0                      # optional: fly this long instead of each scenario's
     reference = "geometric"                # optional: ratios in results.md are to this variant
 
-    [convergence]                          # optional: fit after a step disturbance
-    scenario = "step_force"
+    [[convergence]]                        # optional, repeatable: fit after a step disturbance
+    scenario = "step_force"                # a name / path, or an inline [convergence.scenario] table
     controllers = ["geometric", "sanm"]    # default: the suite's controllers
     step_time_s = 4.0                      # default: the scenario's force step start_s
     duration_s = 30.0                      # default: the suite's duration_s or the scenario's
@@ -73,17 +73,21 @@ class StateNoise:
 
 @dataclass(frozen=True)
 class ConvergenceSpec:
-    """The step-disturbance convergence fit.
+    """One step-disturbance convergence fit.
 
     Attributes:
-        scenario: path of the scenario flown.
+        scenario: path of the scenario flown, or None for an inline one.
+        scenario_data: the inline ``scenario`` table as parsed, or None.
+        scenario_file: the suite file (inline scenarios' errors and relative references).
         scenario_name: its name.
         controllers: variants fitted.
         step_time_s: when the step disturbance starts, s.
         duration_s: flight time, s.
     """
 
-    scenario: Path
+    scenario: Path | None
+    scenario_data: dict | None
+    scenario_file: str
     scenario_name: str
     controllers: tuple[Variant, ...]
     step_time_s: float
@@ -128,7 +132,7 @@ class Suite:
         seed_mode: ``"offset"`` (added to each scenario's seed) or ``"absolute"``.
         duration_s: flight time override, s, or None.
         reference: variant the ratios are taken to.
-        convergence: the convergence fit, or None.
+        convergence: the convergence fits (possibly none).
         long: the long run, or None.
     """
 
@@ -143,7 +147,7 @@ class Suite:
     seed_mode: str
     duration_s: float | None
     reference: str
-    convergence: ConvergenceSpec | None = None
+    convergence: tuple[ConvergenceSpec, ...] = ()
     long: LongRunSpec | None = None
     notes: dict = field(default_factory=dict)
 
@@ -208,6 +212,33 @@ def _step_time(scn) -> float | None:
     return None
 
 
+def _convergence(c: Table, controllers, duration, here: Path, path: Path) -> "ConvergenceSpec":
+    from sim_bridge.scenario import scenario_from_table
+
+    if isinstance(c.raw("scenario"), dict):
+        st = c.section("scenario")
+        cscn = scenario_from_table(Table(st.data, c.file, st.prefix), path)
+        cpath, data = None, st.data
+    else:
+        cpath, cscn = _load_scenario_ref(c, "scenario", c.str("scenario"), here)
+        data = None
+    cctrl = _variants(c, "controllers", controllers)
+    dur = duration if duration is not None else cscn.duration_s
+    dur = c.float("duration_s", dur, lo=0.0, lo_open=True, hi=MAX_LONG_DURATION_S)
+    default_step = _step_time(cscn)
+    if c.has("step_time_s") or default_step is None:
+        if not c.has("step_time_s"):
+            raise c.error("step_time_s", f"required: scenario {cscn.name!r} has no force step to "
+                          "take it from")
+        step = c.float("step_time_s", lo=0.0, lo_open=True, hi=dur, hi_open=True)
+    else:
+        step = default_step
+    if step >= dur:
+        raise c.error("step_time_s", f"step at {step:g} s is not inside the {dur:g} s flight")
+    c.done()
+    return ConvergenceSpec(cpath, data, c.file, cscn.name, cctrl, step, dur)
+
+
 def suite_from_table(t: Table, path: Path) -> Suite:
     """Build a :class:`Suite` from a parsed suite file; refuses unknown keys."""
     from sim_bridge.scenario import list_builtin_scenarios, scenario_from_table
@@ -241,7 +272,7 @@ def suite_from_table(t: Table, path: Path) -> Suite:
     if isinstance(seeds_raw, bool):
         raise t.error("seeds", "expected a count or a list of integers")
     if isinstance(seeds_raw, int):
-        n = t.int("seeds", lo=1, hi=MAX_SEEDS)
+        n = t.int("seeds", 1, lo=1, hi=MAX_SEEDS)
         seeds, mode = tuple(range(n)), "offset"
     elif isinstance(seeds_raw, list) and seeds_raw and all(
             isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2 ** 31 for s in seeds_raw):
@@ -261,26 +292,15 @@ def suite_from_table(t: Table, path: Path) -> Suite:
     if reference not in {v.name for v in controllers}:
         raise t.error("reference", f"{reference!r} is not one of the suite's controllers")
 
-    convergence = None
+    convergence = []
     if t.has("convergence"):
-        c = t.section("convergence")
-        ref = c.str("scenario")
-        cpath, cscn = _load_scenario_ref(c, "scenario", ref, here)
-        cctrl = _variants(c, "controllers", controllers)
-        dur = duration if duration is not None else cscn.duration_s
-        dur = c.float("duration_s", dur, lo=0.0, lo_open=True, hi=MAX_LONG_DURATION_S)
-        default_step = _step_time(cscn)
-        if c.has("step_time_s") or default_step is None:
-            if not c.has("step_time_s"):
-                raise c.error("step_time_s", f"required: scenario {cscn.name!r} has no force step to "
-                              "take it from")
-            step = c.float("step_time_s", lo=0.0, lo_open=True, hi=dur, hi_open=True)
-        else:
-            step = default_step
-        if step >= dur:
-            raise c.error("step_time_s", f"step at {step:g} s is not inside the {dur:g} s flight")
-        c.done()
-        convergence = ConvergenceSpec(cpath, cscn.name, cctrl, step, dur)
+        entries = [t.section("convergence")] if isinstance(t.raw("convergence"), dict) \
+            else t.sections("convergence")
+        for c in entries:
+            spec = _convergence(c, controllers, duration, here, path)
+            if spec.scenario_name in {x.scenario_name for x in convergence}:
+                raise c.error("scenario", f"scenario name {spec.scenario_name!r} is fitted twice")
+            convergence.append(spec)
 
     long = None
     if t.has("long"):
@@ -306,4 +326,4 @@ def suite_from_table(t: Table, path: Path) -> Suite:
     return Suite(name=name, description=description, path=path, scenarios=tuple(paths),
                  scenario_names=tuple(names), disturbance_scenarios=tuple(dist),
                  controllers=controllers, seeds=seeds, seed_mode=mode, duration_s=duration,
-                 reference=reference, convergence=convergence, long=long)
+                 reference=reference, convergence=tuple(convergence), long=long)

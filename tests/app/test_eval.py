@@ -1,0 +1,259 @@
+"""sanm-companion eval: the quick suite end to end, the convergence fit, suite refusals,
+and the recording loop against run_scenario (a second implementation of the same loop)."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sanm_companion.config.validate import ConfigError
+from sanm_companion.eval import cli as eval_cli
+from sanm_companion.eval.convergence import error_envelope, fit_exp_decay, fit_step_response
+from sanm_companion.eval.runner import Job, Progress, execute
+from sanm_companion.eval.suite import load_suite
+from sanm_companion.eval.variants import parse_variant
+
+
+# ------------------------------------------------------------------ end to end (quick suite)
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval_quick")
+    args = argparse.Namespace(suite="quick", jobs=2, out=str(out), long=False, no_progress=True)
+    rc = eval_cli.run(args)
+    return rc, out
+
+
+def test_quick_suite_writes_the_three_outputs(quick_run):
+    rc, out = quick_run
+    assert rc == 0
+    for name in ("results.json", "results.md", "rmse.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert (out / "rmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "results.md").read_text()
+    assert "### step_force" in md and "RMSE / geometric" in md and "beta 1/s" in md
+
+
+def test_quick_results_json_is_complete_and_consistent(quick_run):
+    _, out = quick_run
+    doc = json.loads((out / "results.json").read_text())
+    suite = load_suite("quick")
+    runs = [r for r in doc["runs"] if r["kind"] == "suite"]
+    assert len(runs) == len(suite.scenarios) * len(suite.controllers) * len(suite.seeds)
+    assert all(r["status"] == "ok" and not r["diverged"] for r in runs)
+    summ = doc["summary"]["scenarios"]
+    for r in runs:  # the summary mean over one seed is the run itself; ratio recomputed here
+        s = summ[r["scenario"]][r["controller"]]
+        assert s["rmse_pos_m"] == pytest.approx(r["rmse_pos_m"], rel=1e-12)
+        g = next(q for q in runs if q["scenario"] == r["scenario"] and q["controller"] == "geometric")
+        assert s["ratio_rmse_to_ref"] == pytest.approx(r["rmse_pos_m"] / g["rmse_pos_m"], rel=1e-12)
+        # metrics of a run agree with themselves: RMSE^2 = sum of the per-axis RMSE^2
+        assert r["rmse_pos_m"] ** 2 == pytest.approx(sum(a * a for a in r["rmse_pos_axis_m"]), rel=1e-9)
+        assert r["rmse_pos_m"] <= r["max_pos_err_m"]
+
+
+def test_quick_ordering_sanm_beats_geometric_on_the_step(quick_run):
+    _, out = quick_run
+    doc = json.loads((out / "results.json").read_text())
+    s = doc["summary"]["scenarios"]["step_force"]
+    assert s["sanm"]["rmse_pos_m"] < s["geometric"]["rmse_pos_m"]
+    assert s["sanm"]["rmse_pos_m"] < s["geometric-integral"]["rmse_pos_m"]
+    conv = doc["summary"]["convergence"]["step_force"]
+    # geometric control (no integral, no learning) keeps a constant offset under a constant
+    # force, which the fit reports as epsilon; SANM's learnt force must shrink that ball
+    assert conv["sanm"]["fit"]["epsilon"] < 0.25 * conv["geometric"]["fit"]["epsilon"]
+
+
+# ------------------------------------------------------------------ convergence fit
+def test_fit_recovers_a_synthetic_envelope():
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 12.0, 0.004)
+    y = 0.31 * np.exp(-0.85 * t) + 0.012 + rng.normal(0.0, 2e-4, t.size)
+    f = fit_exp_decay(t, y)
+    assert f.alpha == pytest.approx(0.31, rel=5e-3)
+    assert f.beta == pytest.approx(0.85, rel=5e-3)
+    assert f.epsilon == pytest.approx(0.012, abs=2e-4)
+    assert f.rms_residual == pytest.approx(2e-4, rel=0.1)
+
+
+def test_fit_exact_data_and_zero_ball():
+    t = np.linspace(0.0, 5.0, 300)
+    f = fit_exp_decay(t, 2.0 * np.exp(-3.0 * t))
+    assert (f.alpha, f.beta) == (pytest.approx(2.0, rel=1e-6), pytest.approx(3.0, rel=1e-6))
+    assert f.epsilon == pytest.approx(0.0, abs=1e-7)
+
+
+def test_step_response_envelope_of_a_damped_oscillation():
+    """|e| = alpha e^(-beta tau) |cos(w tau)| + eps after a rise: the fit starts at the peak
+    and rides on the oscillation's peaks, which lie on the true envelope."""
+    t = np.arange(0.0, 20.0, 0.004)
+    t_step = 3.0
+    tau = np.clip(t - t_step, 0.0, None)
+    e = np.where(t < t_step, 0.0, 0.2 * np.exp(-0.6 * tau) * np.abs(np.cos(2.0 * np.pi * tau)) + 0.01)
+    ex = np.stack([0.6 * e, 0.8 * e, 0.0 * e], axis=1)  # norm = e
+    f = fit_step_response(t, ex, t_step)
+    assert f.t0_s == pytest.approx(t_step, abs=0.005)
+    assert f.peak == pytest.approx(0.21, rel=1e-6)
+    assert f.beta == pytest.approx(0.6, rel=0.1)
+    # the running max from the future is a staircase through the peaks (every 0.5 s), which
+    # lies between the true envelope and the true envelope 0.5 s later: alpha is inside
+    # [0.2 e^(-0.6 * 0.5), 0.2]
+    assert 0.2 * np.exp(-0.6 * 0.5) <= f.alpha <= 0.2
+    assert f.epsilon == pytest.approx(0.01, abs=0.002)
+
+
+def test_envelope_is_running_max_from_the_future():
+    t = np.arange(10.0)
+    e = np.array([0, 0, 5, 1, 3, 2, 0.5, 1, 0.2, 0.1])
+    tau, env, t0 = error_envelope(t, e, 1.0)
+    assert t0 == 2.0
+    np.testing.assert_array_equal(env, [5, 3, 3, 2, 1, 1, 0.2, 0.1])
+    np.testing.assert_array_equal(tau, np.arange(8.0))
+
+
+def test_fit_refuses_bad_input():
+    with pytest.raises(ValueError, match="at least 5"):
+        fit_exp_decay(np.arange(3.0), np.ones(3))
+    with pytest.raises(ValueError, match="finite"):
+        fit_exp_decay(np.arange(6.0), np.array([1, 2, np.nan, 1, 1, 1.0]))
+    with pytest.raises(ValueError, match="increasing"):
+        fit_exp_decay(np.array([0, 1, 1, 2, 3.0]), np.ones(5))
+    with pytest.raises(ValueError, match="after the step"):
+        error_envelope(np.arange(10.0), np.ones(10), 8.0)
+
+
+# ------------------------------------------------------------------ suite files
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "suite.toml"
+    p.write_text(text)
+    return p
+
+
+GOOD = 'scenarios = ["step_force"]\ncontrollers = ["geometric", "sanm"]\n'
+
+
+@pytest.mark.parametrize("text, key", [
+    (GOOD + "bogus = 1\n", "bogus"),
+    ('scenarios = ["step_force"]\ncontrollers = ["geometric", "sanm-x"]\n', "controllers[1]"),
+    ('scenarios = ["step_force"]\ncontrollers = ["sanm-n0"]\n', "controllers[0]"),
+    ('scenarios = ["no_such_scenario"]\ncontrollers = ["sanm"]\n', "scenarios[0]"),
+    ('scenarios = ["step_force"]\n', "controllers"),
+    (GOOD + "seeds = 0\n", "seeds"),
+    (GOOD + 'seeds = "three"\n', "seeds"),
+    (GOOD + 'reference = "geometric-integral"\n', "reference"),
+    (GOOD + 'disturbance_scenarios = ["moment_sine"]\n', "disturbance_scenarios[0]"),
+    (GOOD + "duration_s = 1.0\n", "duration_s"),
+    (GOOD + '[convergence]\nscenario = "hover_nominal"\n', "convergence.step_time_s"),
+    (GOOD + '[convergence]\nscenario = "step_force"\nstep_time_s = 99.0\n', "convergence.step_time_s"),
+    (GOOD + '[long]\nduration_s = 5.0\nposition_noise_m = -1.0\n', "long.position_noise_m"),
+    (GOOD + '[[convergence]]\nscenario = "step_force"\n[[convergence]]\nscenario = "step_force"\n',
+     "convergence[1].scenario"),
+    (GOOD + '[convergence]\n[convergence.scenario]\nduration_s = 10.0\n', "convergence.scenario.trajectory"),
+    (GOOD + '[long]\n[long.scenario]\nduration_s = 10.0\n', "long.scenario.trajectory"),
+])
+def test_bad_suite_refused_naming_file_and_key(tmp_path, text, key):
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_suite(p)
+    assert ei.value.file == str(p)
+    assert ei.value.key == key, str(ei.value)
+    assert str(p) in str(ei.value)
+
+
+def test_bad_suite_on_the_command_line_exits_2_and_flies_nothing(tmp_path, capsys):
+    p = _write(tmp_path, GOOD + "seedz = 3\n")
+    out = tmp_path / "out"
+    rc = eval_cli.run(argparse.Namespace(suite=str(p), jobs=1, out=str(out), long=False, no_progress=True))
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and "seedz" in err
+    assert not out.exists()
+
+
+def test_suite_seeds_and_defaults(tmp_path):
+    s = load_suite(_write(tmp_path, GOOD + "seeds = [4, 9]\n"))
+    assert s.seeds == (4, 9) and s.seed_mode == "absolute" and s.seed_for(5, 9) == 9
+    s = load_suite(_write(tmp_path, GOOD + "seeds = 3\n[convergence]\nscenario = \"step_force\"\n"))
+    assert s.seeds == (0, 1, 2) and s.seed_for(5, 2) == 7
+    assert s.convergence[0].step_time_s == 4.0  # from the scenario's force step
+    d = load_suite("default")
+    assert set(d.scenario_names) >= {"step_force", "hover_nominal", "figure8_wind"}
+    assert [v.name for v in d.controllers][:3] == ["geometric", "geometric-integral", "sanm"]
+    assert d.long is not None and d.long.duration_s == 600.0 and d.long.noise.any
+    assert [c.scenario_name for c in d.convergence] == ["step_force", "step_force_turbulence"]
+    assert d.convergence[1].scenario is None and d.convergence[1].step_time_s == 4.0
+
+
+def test_variants_configure_the_settings():
+    from sanm_companion.config.controller_file import load_controller_config
+
+    cfg = load_controller_config("default")
+    a = parse_variant("sanm-adaptive-only").configure(cfg).sanm.slices
+    assert a.mass == a.inertia == (True, True, True) and a.net_x == a.net_R == (False, False, False)
+    n = parse_variant("sanm-networks-only").configure(cfg).sanm.slices
+    assert n.mass == n.inertia == (False, False, False) and n.net_x == n.net_R == (True, True, True)
+    c25 = parse_variant("sanm-n25").configure(cfg).sanm
+    assert c25.network_x.neurons == c25.network_R.neurons == 25
+    assert parse_variant("geometric").configure(cfg) is cfg
+    with pytest.raises(ValueError, match="unknown controller variant"):
+        parse_variant("pid")
+
+
+# ------------------------------------------------------------------ loop, runner, progress
+def test_recording_loop_matches_run_scenario_and_noise_changes_it():
+    """Without noise the recording loop is the same loop as run_scenario (same metrics to
+    the last bit); with seeded state noise it differs, reproducibly."""
+    import dataclasses
+
+    from sanm_companion.app.sim_loop import run_scenario
+    from sanm_companion.eval.loop import fly_recorded
+    from sanm_companion.eval.suite import StateNoise
+    from sim_bridge.scenario import load_scenario
+
+    scn = dataclasses.replace(load_scenario("step_force"), actuator_delay_s=0.006)
+    cfg = parse_variant("sanm-n9").configure(scn.controller_config)
+    ref = run_scenario(scn, "sanm", controller_config=cfg, duration_s=5.0)
+    rec = fly_recorded(scn, "sanm", cfg, duration_s=5.0)
+    assert rec.metrics.rmse_pos_m == ref.rmse_pos_m
+    assert rec.metrics.max_pos_err_m == ref.max_pos_err_m
+    assert rec.final_estimates["phi_x_bar_m_s2"] == pytest.approx(ref.estimates["phi_x_bar_m_s2"], abs=1e-12)
+    assert rec.max_norm_W_x > 0.0
+    noise = StateNoise(position_m=0.01, velocity_m_s=0.02, attitude_rad=0.005, rate_rad_s=0.01)
+    a = fly_recorded(scn, "sanm", cfg, duration_s=2.0, noise=noise, noise_seed=3)
+    b = fly_recorded(scn, "sanm", cfg, duration_s=2.0, noise=noise, noise_seed=3)
+    c = fly_recorded(scn, "sanm", cfg, duration_s=2.0, noise=noise, noise_seed=4)
+    np.testing.assert_array_equal(a.e_x_m, b.e_x_m)
+    assert not np.array_equal(a.e_x_m, c.e_x_m)
+
+
+def test_rotation_exp_against_axis_angle():
+    from sanm_companion.core.so3 import rotation_angle_rad
+    from sanm_companion.eval.loop import rotation_exp
+
+    d = np.array([0.3, -0.2, 0.5])
+    R = rotation_exp(d)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(R @ d, d, atol=1e-12)  # the axis is fixed
+    assert rotation_angle_rad(R, np.eye(3)) == pytest.approx(np.linalg.norm(d), rel=1e-12)
+
+
+def test_failed_job_is_reported_not_raised():
+    r = execute(Job("suite", "sanm", scenario="/nonexistent/x.toml", seed=1))
+    assert r["status"] == "error" and "x.toml" in r["error"]
+    r = execute(Job("bogus", "sanm"))
+    assert r["status"] == "error" and "bogus" in r["error"]
+
+
+def test_progress_bar_text():
+    clock = iter([0.0, 10.0, 20.0]).__next__
+    buf = io.StringIO()
+    p = Progress(4, buf, width=8, clock=clock)
+    p.advance("a")
+    assert p.done == 1 and "[##......] 1/4  25%" in buf.getvalue() and "ETA 0:30" in buf.getvalue()
+    p.advance("b", failed=True)
+    assert "1 failed" in buf.getvalue().splitlines()[-1]
