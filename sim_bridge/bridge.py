@@ -13,7 +13,9 @@ Time:
 * Lockstep: time stands still at t = 0 until the first SET_ACTUATOR_CONTROL_TARGET
   (the t = 0 ODOMETRY is repeated every ``lockstep_timeout_s`` meanwhile). Each
   setpoint (group 0) then advances physics one control period with that setpoint and
-  the ODOMETRY of the new state goes out at once. When no setpoint has arrived for
+  the ODOMETRY of the new state goes out at once. A setpoint whose ``time_usec`` equals
+  the previous one (a re-send: the companion answers each state once) does not advance
+  physics; the current ODOMETRY is repeated instead. When no setpoint has arrived for
   ``lockstep_timeout_s`` of wall time, physics free-runs at ``speed`` x real time (so
   the offboard-loss failsafe, the fallback controller and auto-disarm still act),
   until the next setpoint.
@@ -136,7 +138,7 @@ class Bridge:
         stats: bridge counters (``stats_report()`` adds the per-link ones).
     """
 
-    STAT_KEYS = ("ticks", "lockstep_ticks", "setpoints_valid", "setpoints_refused_nonfinite",
+    STAT_KEYS = ("ticks", "lockstep_ticks", "lockstep_resends", "setpoints_valid", "setpoints_refused_nonfinite",
                  "setpoint_channels_clamped", "setpoints_other_group", "rx_other_system",
                  "rx_own_sysid", "rx_ignored", "rx_handler_errors", "commands", "commands_unsupported", "failsafes",
                  "realtime_overruns")
@@ -288,6 +290,7 @@ class Bridge:
         # the state at t = 0 is repeated every lockstep timeout for a late companion
         self._free_running = not o.lockstep
         self._lockstep_started = False
+        self._last_sp_time_usec = 0
         next_hb = now
         fds = {link.ep.fileno(): link for link in self.links}
         while not should_stop():
@@ -520,6 +523,15 @@ class Bridge:
             self._last_sp_wall = time.monotonic()
             self._free_running = False
             self._lockstep_started = True
+            t_us = int(getattr(msg, "time_usec", 0) or 0)
+            if t_us and t_us == self._last_sp_time_usec:
+                # a re-send of the setpoint that already advanced physics (the companion
+                # holding its command, or its answer to a lost ODOMETRY): do not advance
+                # again; repeat the current state so a lost ODOMETRY is recovered
+                self.stats["lockstep_resends"] += 1
+                self._send_telemetry(self.links[0], "ODOMETRY")
+                return
+            self._last_sp_time_usec = t_us
             self.stats["lockstep_ticks"] += 1
             self._tick()
 
