@@ -4,8 +4,9 @@ The paper claims near-exponential stability: the tracking error enters a ball of
 epsilon at rate beta. After a step disturbance starting at ``t_step``:
 
 1. the position error norm ``|e_x|(t)`` is taken from the step on;
-2. the fit starts at the largest error after the step (``t_0``, the peak), because the
-   error first has to grow before it can decay;
+2. the fit starts at the largest error within ``peak_window_s`` after the step (``t_0``,
+   the peak), because the error first has to grow before it can decay (the window keeps
+   a late turbulence excursion from being taken for the step's peak);
 3. the envelope is the running maximum from the future, ``env(t) = max_{s >= t} |e_x|(s)``:
    monotone non-increasing, it rides on the peaks of an oscillating decay and equals
    ``|e_x|`` for a monotone one;
@@ -138,13 +139,15 @@ def fit_exp_decay(tau_s: np.ndarray, y: np.ndarray, *, beta_min: float | None = 
                   rms_residual=math.sqrt(s / y.size), n_samples=int(y.size))
 
 
-def error_envelope(t_s: np.ndarray, e_norm: np.ndarray, t_step_s: float) -> tuple[np.ndarray, np.ndarray, float]:
+def error_envelope(t_s: np.ndarray, e_norm: np.ndarray, t_step_s: float,
+                   peak_window_s: float = math.inf) -> tuple[np.ndarray, np.ndarray, float]:
     """The decaying envelope of an error norm after a step at ``t_step_s``.
 
     Args:
         t_s: sample times, s, (N,).
         e_norm: error norm, e.g. ``|e_x|`` in m, (N,).
         t_step_s: step time, s.
+        peak_window_s: look for the peak in ``[t_step_s, t_step_s + peak_window_s]``, s.
 
     Returns:
         ``(tau_s, env, t0_s)``: times from the peak after the step, s; the running maximum
@@ -158,7 +161,8 @@ def error_envelope(t_s: np.ndarray, e_norm: np.ndarray, t_step_s: float) -> tupl
     sel = np.flatnonzero(t >= t_step_s)
     if sel.size < 5:
         raise ValueError(f"fewer than 5 samples after the step at {t_step_s:g} s")
-    i0 = int(sel[0] + np.argmax(e[sel]))
+    win = sel[t[sel] <= t_step_s + peak_window_s]
+    i0 = int(win[0] + np.argmax(e[win]))
     tt, ee = t[i0:], e[i0:]
     if tt.size < 5:
         raise ValueError("the error peaks fewer than 5 samples before the end")
@@ -166,19 +170,21 @@ def error_envelope(t_s: np.ndarray, e_norm: np.ndarray, t_step_s: float) -> tupl
     return tt - tt[0], env, float(tt[0])
 
 
-def fit_step_response(t_s: np.ndarray, e_x_m: np.ndarray, t_step_s: float) -> ExpFit:
+def fit_step_response(t_s: np.ndarray, e_x_m: np.ndarray, t_step_s: float,
+                      peak_window_s: float = math.inf) -> ExpFit:
     """Fit ``alpha e^(-beta (t - t0)) + epsilon`` to the envelope of ``|e_x|`` after a step.
 
     Args:
         t_s: sample times, s, (N,).
         e_x_m: position errors, NED, m, (N, 3) (or norms, (N,)).
         t_step_s: when the step disturbance starts, s.
+        peak_window_s: see :func:`error_envelope`, s.
 
     Returns:
         :class:`ExpFit` with ``t0_s`` the peak time and ``peak`` the peak error, m.
     """
     e = np.asarray(e_x_m, dtype=float)
     norm = np.linalg.norm(e, axis=1) if e.ndim == 2 else e.reshape(-1)
-    tau, env, t0 = error_envelope(t_s, norm, t_step_s)
+    tau, env, t0 = error_envelope(t_s, norm, t_step_s, peak_window_s)
     f = fit_exp_decay(tau, env)
     return ExpFit(f.alpha, f.beta, f.epsilon, f.rms_residual, f.n_samples, t0_s=t0, peak=float(env[0]))

@@ -28,6 +28,10 @@ TARGET_RATIO_GEOMETRIC = 0.5
 """Target: SANM RMSE <= this x geometric on every disturbance scenario."""
 TARGET_RATIO_GEOMETRIC_INTEGRAL = 0.8
 """Target: mean over disturbance scenarios of SANM RMSE / geometric-integral RMSE <= this."""
+LOST_ATTITUDE_DEG = 90.0
+"""A run whose attitude error (angle of R_c^T R) ever exceeds this has lost attitude control
+(the vehicle turned over), even if its position error stayed inside the sim's divergence
+bound; the summary counts such runs and the "no divergence" target fails on them."""
 
 
 def _finite(x) -> bool:
@@ -44,6 +48,12 @@ def _g(x) -> str:
     if not _finite(x):
         return "n/a"
     return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.3g}"
+
+
+def _lost(r: dict) -> bool:
+    """True if a run's attitude error exceeded LOST_ATTITUDE_DEG."""
+    m = r.get("max_att_deg")
+    return _finite(m) and m > LOST_ATTITUDE_DEG
 
 
 def _ratio(a, b) -> float | None:
@@ -82,6 +92,7 @@ def summarize(suite, results: list[dict]) -> dict:
             scen[name][v] = {
                 "runs": len(runs), "errors": len(runs) - len(ok),
                 "diverged": sum(1 for r in ok if r["diverged"]),
+                "lost_attitude": sum(1 for r in ok if _lost(r)),
                 "rmse_pos_m": _mean(rm), "rmse_pos_m_min": min(rm) if rm else None,
                 "rmse_pos_m_max": max(rm) if rm else None,
                 "max_pos_err_m": _mean(mx), "rmse_att_deg": _mean(att),
@@ -120,9 +131,9 @@ def summarize(suite, results: list[dict]) -> dict:
                 continue
             conv[c.scenario_name][r["controller"]] = {
                 k: r.get(k) for k in ("status", "error", "neurons", "fit", "rmse_pos_m", "max_pos_err_m",
-                                      "diverged", "diverged_reason")}
+                                      "diverged", "diverged_reason", "tail_max_m", "tail_s")}
             if r["status"] == "ok" and r.get("fit") and parse_variant(r["controller"]).neurons is not None:
-                eps_n.append((r["neurons"], r["fit"]["epsilon"], r["fit"]["beta"]))
+                eps_n.append((r["neurons"], r["fit"]["epsilon"], r["fit"]["beta"], r.get("tail_max_m")))
         eps_by[c.scenario_name] = sorted(eps_n)
     long = [r for r in results if r["kind"] == "long"]
 
@@ -148,22 +159,28 @@ def summarize(suite, results: list[dict]) -> dict:
                         "detail": "n/a" if m is None else f"{m:.3f} over {gi['disturbance']['scenarios']}"})
     n_div = sum(1 for r in results if r.get("status") == "ok" and r.get("diverged"))
     n_err = sum(1 for r in results if r.get("status") != "ok")
-    targets.append({"target": "no divergence", "met": n_div == 0 and n_err == 0,
-                    "detail": f"{n_div} diverged, {n_err} failed of {len(results)} runs"})
+    lost = [r for r in results if r.get("status") == "ok" and r["kind"] == "suite" and _lost(r)]
+    lost_where = sorted({f"{by_file.get(r.get('scenario_file'), '?')}/{r['controller']}" for r in lost})
+    targets.append({"target": "no divergence", "met": n_div == 0 and n_err == 0 and not lost,
+                    "detail": f"{n_div} diverged (|e_x| > bound), {len(lost)} lost attitude (error > "
+                              f"{LOST_ATTITUDE_DEG:g} deg" + (": " + ", ".join(lost_where) if lost_where else "")
+                              + f"), {n_err} failed, of {len(results)} runs"})
     for cname, eps_n in eps_by.items():
         if len(eps_n) < 2:
             continue
-        eps = [e for _, e, _ in eps_n]
+        eps = [e for _, e, _, _ in eps_n]
         falling = all(b <= a for a, b in zip(eps, eps[1:]))
         targets.append({"target": f"epsilon falls as neurons increase ({cname})", "met": falling,
-                        "detail": ", ".join(f"n={n}: {_g(e)} m" for n, e, _ in eps_n)})
+                        "detail": ", ".join(f"n={n}: eps {_g(e)} m, tail max {_g(tm)} m"
+                                            for n, e, _, tm in eps_n)})
     return {
         "scenarios": scen, "reference": ref, "mean_ratio_sanm_gi": gi,
         "convergence": conv,
-        "epsilon_vs_neurons": {k: [{"neurons": n, "epsilon_m": e, "beta_1_s": b} for n, e, b in v]
+        "epsilon_vs_neurons": {k: [{"neurons": n, "epsilon_m": e, "beta_1_s": b, "tail_max_m": tm}
+                                   for n, e, b, tm in v]
                                for k, v in eps_by.items()},
         "long": long, "targets": targets,
-        "counts": {"runs": len(results), "diverged": n_div, "errors": n_err},
+        "counts": {"runs": len(results), "diverged": n_div, "errors": n_err, "lost_attitude": len(lost)},
     }
 
 
@@ -213,7 +230,8 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
     seeds = ", ".join(map(str, suite.seeds))
     L += [f"Suite file `{suite.path}`; seeds {'scenario seed + ' if suite.seed_mode == 'offset' else ''}"
           f"{{{seeds}}}; {summary['counts']['runs']} runs ({summary['counts']['diverged']} diverged, "
-          f"{summary['counts']['errors']} failed); {meta.get('jobs')} worker(s), wall time "
+          f"{summary['counts']['errors']} failed, {summary['counts']['lost_attitude']} lost attitude "
+          f"control: attitude error > {LOST_ATTITUDE_DEG:g} deg); {meta.get('jobs')} worker(s), wall time "
           f"{_f(meta.get('wall_time_s'), '.1f')} s.", "",
           "Position error `|e_x|` after each scenario's `settle_s`: RMSE and maximum in m, mean over "
           f"seeds (RMSE range over seeds in brackets when they differ); ratios are to `{ref}`.", ""]
@@ -229,6 +247,8 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
             c = _g(s["rmse_pos_m"])
             if s["diverged"] or s["errors"]:
                 c += f" ({s['diverged']} div, {s['errors']} err)"
+            elif s["lost_attitude"]:
+                c += f" ({s['lost_attitude']} lost att.)"
             elif s["ratio_rmse_to_ref"] is not None and v != ref:
                 c += f" ({s['ratio_rmse_to_ref']:.2f})"
             cells.append(c)
@@ -238,8 +258,9 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
     L += ["## Per scenario", ""]
     for n in suite.scenario_names:
         L += [f"### {n}", "",
-              f"| controller | RMSE m | max error m | RMSE / {ref} | max / {ref} | attitude RMSE deg | diverged |",
-              "|---|---:|---:|---:|---:|---:|---:|"]
+              f"| controller | RMSE m | max error m | RMSE / {ref} | max / {ref} | attitude RMSE deg | "
+              "diverged | lost attitude |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for v in variants:
             s = summary["scenarios"][n][v]
             rm = _g(s["rmse_pos_m"])
@@ -247,7 +268,8 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
                 rm += f" [{s['rmse_pos_m_min']:.4f}, {s['rmse_pos_m_max']:.4f}]"
             L.append(f"| {v} | {rm} | {_g(s['max_pos_err_m'])} | {_f(s['ratio_rmse_to_ref'], '.3f')} | "
                      f"{_f(s['ratio_max_to_ref'], '.3f')} | {_f(s['rmse_att_deg'], '.2f')} | "
-                     f"{s['diverged']}/{s['runs']}" + (f" ({s['errors']} failed)" if s["errors"] else "") + " |")
+                     f"{s['diverged']}/{s['runs']}" + (f" ({s['errors']} failed)" if s["errors"] else "")
+                     + f" | {s['lost_attitude']}/{s['runs']} |")
         L.append("")
     gi = summary["mean_ratio_sanm_gi"]
     if gi["all"]["scenarios"]:
@@ -262,20 +284,23 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
         L += [f"## Convergence after the step ({c.scenario_name}, step at {c.step_time_s:g} s, "
               f"{c.duration_s:g} s flown)", "",
               "Envelope `env(t) = max_{s>=t} |e_x|(s)` from the peak after the step, fitted to "
-              "`alpha e^(-beta (t - t_peak)) + epsilon` (least squares, alpha, epsilon >= 0).", "",
-              "| controller | neurons | peak m | t_peak s | alpha m | beta 1/s | epsilon m | fit residual m |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "`alpha e^(-beta (t - t_peak)) + epsilon` (least squares, alpha, epsilon >= 0); the peak is "
+              f"the largest error within {c.peak_window_s:g} s of the step. `tail max` is the largest "
+              f"`|e_x|` over the last {c.tail_s:g} s (no fit).", "",
+              "| controller | neurons | peak m | t_peak s | alpha m | beta 1/s | epsilon m | fit residual m "
+              "| tail max m |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for v, r in summary["convergence"].get(c.scenario_name, {}).items():
             f = r.get("fit") or {}
             if r["status"] != "ok":
-                L.append(f"| {v} | | failed: {r.get('error')} | | | | | |")
+                L.append(f"| {v} | | failed: {r.get('error')} | | | | | | |")
                 continue
             if r.get("diverged"):
-                L.append(f"| {v} | | diverged: {r.get('diverged_reason')} | | | | | |")
+                L.append(f"| {v} | | diverged: {r.get('diverged_reason')} | | | | | | |")
                 continue
             L.append(f"| {v} | {r.get('neurons') or '-'} | {_g(f.get('peak'))} | {_f(f.get('t0_s'), '.2f')} | "
                      f"{_g(f.get('alpha'))} | {_f(f.get('beta'), '.3f')} | {_g(f.get('epsilon'))} | "
-                     f"{_g(f.get('rms_residual'))} |")
+                     f"{_g(f.get('rms_residual'))} | {_g(r.get('tail_max_m'))} |")
         L.append("")
     if summary["long"]:
         L += ["## Long run", "",

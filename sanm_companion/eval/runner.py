@@ -39,6 +39,8 @@ class Job:
         seed: the seed the scenario runs with (turbulence; for ``"long"`` also the noise).
         duration_s: flight time override, s, or None.
         step_time_s: step time for ``"convergence"``, s.
+        peak_window_s, tail_s: fit window start and tail length (``"convergence"``), s.
+        name: the convergence entry's scenario name.
         scenario_data, scenario_file: inline scenario table and its file (``"long"``).
         noise: ``StateNoise`` as a dict (``"long"``).
     """
@@ -53,6 +55,8 @@ class Job:
     scenario_file: str = ""
     noise: dict | None = None
     name: str = ""
+    peak_window_s: float = math.inf
+    tail_s: float = 5.0
 
     @property
     def label(self) -> str:
@@ -79,6 +83,7 @@ def build_jobs(suite, *, long: bool = False) -> list[Job]:
         for v in c.controllers:
             jobs.append(Job("convergence", v.name, scenario="" if c.scenario is None else str(c.scenario),
                             duration_s=c.duration_s, step_time_s=c.step_time_s,
+                            peak_window_s=c.peak_window_s, tail_s=c.tail_s,
                             scenario_data=c.scenario_data, scenario_file=c.scenario_file,
                             name=c.scenario_name))
     for path in suite.scenarios:
@@ -135,9 +140,11 @@ def _execute(job: Job) -> dict:
         if rec.diverged:
             out["fit"] = None
             return out
-        fit = fit_step_response(rec.t_s, rec.e_x_m, float(job.step_time_s))
+        fit = fit_step_response(rec.t_s, rec.e_x_m, float(job.step_time_s), job.peak_window_s)
         out["fit"] = {k: _num(v) for k, v in fit.as_dict().items()}
         norm = np.linalg.norm(rec.e_x_m, axis=1)
+        out["tail_s"] = job.tail_s
+        out["tail_max_m"] = float(norm[rec.t_s >= rec.t_s[-1] - job.tail_s].max())
         every = max(1, int(math.ceil(norm.size / ENVELOPE_POINTS)))
         out["series"] = {"t_s": rec.t_s[::every].round(4).tolist(),
                          "e_norm_m": norm[::every].round(6).tolist()}

@@ -16,6 +16,8 @@
     controllers = ["geometric", "sanm"]    # default: the suite's controllers
     step_time_s = 4.0                      # default: the scenario's force step start_s
     duration_s = 30.0                      # default: the suite's duration_s or the scenario's
+    peak_window_s = 3.0                    # the fit starts at the largest error this soon after the step
+    tail_s = 5.0                           # tail_max_m = largest error over the last tail_s (no fit)
 
     [long]                                 # optional: flown only with ``--long``
     duration_s = 600.0
@@ -83,6 +85,9 @@ class ConvergenceSpec:
         controllers: variants fitted.
         step_time_s: when the step disturbance starts, s.
         duration_s: flight time, s.
+        peak_window_s: the fit starts at the largest error this long after the step, s.
+        tail_s: the fit-free ball ``tail_max_m`` is the largest error over this last part
+            of the flight, s.
     """
 
     scenario: Path | None
@@ -92,6 +97,8 @@ class ConvergenceSpec:
     controllers: tuple[Variant, ...]
     step_time_s: float
     duration_s: float
+    peak_window_s: float = 3.0
+    tail_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -235,8 +242,12 @@ def _convergence(c: Table, controllers, duration, here: Path, path: Path) -> "Co
         step = default_step
     if step >= dur:
         raise c.error("step_time_s", f"step at {step:g} s is not inside the {dur:g} s flight")
+    window = c.float("peak_window_s", 3.0, lo=0.0, lo_open=True)
+    tail = c.float("tail_s", 5.0, lo=0.0, lo_open=True)
+    if tail >= dur - step:
+        raise c.error("tail_s", f"{tail:g} s is not shorter than the {dur - step:g} s after the step")
     c.done()
-    return ConvergenceSpec(cpath, data, c.file, cscn.name, cctrl, step, dur)
+    return ConvergenceSpec(cpath, data, c.file, cscn.name, cctrl, step, dur, window, tail)
 
 
 def suite_from_table(t: Table, path: Path) -> Suite:

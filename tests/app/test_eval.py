@@ -257,3 +257,46 @@ def test_progress_bar_text():
     assert p.done == 1 and "[##......] 1/4  25%" in buf.getvalue() and "ETA 0:30" in buf.getvalue()
     p.advance("b", failed=True)
     assert "1 failed" in buf.getvalue().splitlines()[-1]
+
+
+def test_peak_window_ignores_a_late_excursion():
+    t = np.arange(0.0, 20.0, 0.01)
+    e = np.where(t < 2.0, 0.0, 0.1 * np.exp(-1.0 * np.clip(t - 2.0, 0, None)) + 0.01)
+    e[t > 15.0] = 0.3  # a late excursion bigger than the step's peak
+    _, env_all, t0_all = error_envelope(t, e, 2.0)
+    _, env_win, t0_win = error_envelope(t, e, 2.0, peak_window_s=3.0)
+    assert t0_all > 15.0 and t0_win == pytest.approx(2.0)
+    assert env_win[0] == pytest.approx(0.3)  # the envelope still bounds everything after t0
+
+
+# ------------------------------------------------------------------ summary arithmetic
+def _fake(scenario_file, controller, rmse, mx=None, att=1.0, diverged=False):
+    return {"kind": "suite", "status": "ok", "scenario_file": scenario_file, "controller": controller,
+            "seed": 0, "rmse_pos_m": rmse, "max_pos_err_m": mx if mx is not None else 2 * rmse,
+            "rmse_att_deg": att, "max_att_deg": att, "saturation_frac": 0.0, "diverged": diverged}
+
+
+def test_summary_ratios_targets_and_lost_attitude(tmp_path):
+    from sanm_companion.eval.report import summarize
+
+    p = tmp_path / "s.toml"
+    p.write_text('scenarios = ["step_force", "moment_sine"]\n'
+                 'disturbance_scenarios = ["step_force", "moment_sine"]\n'
+                 'controllers = ["geometric", "geometric-integral", "sanm"]\n')
+    suite = load_suite(p)
+    f_step, f_mom = (str(x) for x in suite.scenarios)
+    res = [_fake(f_step, "geometric", 0.2), _fake(f_step, "geometric-integral", 0.1),
+           _fake(f_step, "sanm", 0.04),
+           _fake(f_mom, "geometric", 0.01), _fake(f_mom, "geometric-integral", 0.01),
+           _fake(f_mom, "sanm", 0.006, att=120.0)]
+    s = summarize(suite, res)
+    assert s["scenarios"]["step_force"]["sanm"]["ratio_rmse_to_ref"] == pytest.approx(0.2)
+    assert s["scenarios"]["moment_sine"]["sanm"]["ratio_rmse_to_ref"] == pytest.approx(0.6)
+    assert s["mean_ratio_sanm_gi"]["disturbance"]["mean"] == pytest.approx((0.4 + 0.6) / 2)
+    t = {x["target"].split(" (")[0]: x for x in s["targets"]}
+    assert not t["SANM RMSE <= 0.5 x geometric on every disturbance scenario"]["met"]
+    assert "moment_sine: 0.600" in t["SANM RMSE <= 0.5 x geometric on every disturbance scenario"]["detail"]
+    assert t["mean SANM / geometric-integral RMSE <= 0.8 over disturbance scenarios"]["met"]
+    nd = t["no divergence"]
+    assert not nd["met"] and "moment_sine/sanm" in nd["detail"]  # 120 deg: turned over
+    assert s["scenarios"]["moment_sine"]["sanm"]["lost_attitude"] == 1
