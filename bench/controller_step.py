@@ -1,8 +1,8 @@
 """Time one controller step: SANM and the geometric baseline.
 
-Replays a realistic state sequence (a hover in which position, attitude and rate carry
-seeded small errors, the controller state threaded through so every adaptive law runs)
-and prints one line per controller:
+Replays a realistic state sequence (SANM's own closed-loop figure-8 on a rigid body with
+mass error, a side force and measurement noise; the controller state threaded through so
+every adaptive law runs) and prints one line per controller:
 
     sanm       median  48.1 us  p99  70.2 us  (20000 steps)
     geometric  median 130.0 us  p99 160.3 us  (20000 steps)
@@ -20,27 +20,50 @@ import numpy as np
 from sanm_companion.config.controller_file import load_controller_config
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.controller import make_controller
-from sanm_companion.core.so3 import euler_to_R
+from sanm_companion.core.trajectory import Figure8
 from sanm_companion.core.types import TrajectorySample, VehicleState
 
 
 def states(n: int, seed: int = 0):
+    """A realistic (state, reference) sequence: SANM flying the figure-8 on a rigid body
+    with 30 % more mass than nominal, a steady 1.5 m/s^2 side force and seeded noise on the
+    measured position and rates, integrated at 1 kHz with the achieved wrench."""
     rng = np.random.default_rng(seed)
-    z = np.zeros(3)
-    ref = TrajectorySample(0.0, np.array([0.0, 0.0, -2.0]), z, z, z, z, np.array([1.0, 0.0, 0.0]), z, z)
-    out = []
+    veh = load_vehicle("iris")
+    ctrl = make_controller("sanm", load_controller_config("default"), veh)
+    traj = Figure8(np.array([0.0, 0.0, -2.0]), (1.25, 0.75), 2 * np.pi, ramp_s=1.0)
+    m, J = 1.3 * veh.mass_kg, np.array(veh.inertia_diag_kg_m2)
+    x, v, R, Om = traj.sample(0.0).x_ned_m.copy(), np.zeros(3), np.eye(3), np.zeros(3)
+    e3, g, h = np.array([0.0, 0.0, 1.0]), 9.80665, 1e-3
+    st, seq = ctrl.initial_state(), []
     for k in range(n):
-        out.append(VehicleState(0.004 * k, np.array([0.0, 0.0, -2.0]) + rng.normal(scale=0.01, size=3),
-                                rng.normal(scale=0.05, size=3), euler_to_R(*rng.normal(scale=0.01, size=3)),
-                                rng.normal(scale=0.05, size=3)))
-    return out, ref
+        t = 0.004 * k
+        meas = VehicleState(t, x + rng.normal(scale=0.002, size=3), v.copy(), R.copy(),
+                            Om + rng.normal(scale=0.005, size=3))
+        ref = traj.sample(t)
+        seq.append((meas, ref))
+        st, out = ctrl.step(st, meas, ref)
+        for _ in range(4):
+            a = -out.f_achieved_N / m * (R @ e3) + g * e3 + np.array([0.0, 1.5, 0.0])
+            Omd = (out.M_achieved_frd_Nm - np.cross(Om, J * Om)) / J
+            v, x, Om = v + h * a, x + h * (v + h * a), Om + h * Omd
+            R = R @ _expm(h * Om)
+    return seq
 
 
-def time_controller(ctrl, seq, ref) -> np.ndarray:
+def _expm(w):
+    th = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
+
+
+def time_controller(ctrl, seq) -> np.ndarray:
     st = ctrl.initial_state()
     dts = np.empty(len(seq))
     clock = time.perf_counter
-    for i, meas in enumerate(seq):
+    for i, (meas, ref) in enumerate(seq):
         t0 = clock()
         st, _ = ctrl.step(st, meas, ref)
         dts[i] = clock() - t0
@@ -54,11 +77,11 @@ def main() -> None:
     args = ap.parse_args()
     cfg = load_controller_config("default").with_sanm(neurons=args.neurons)
     veh = load_vehicle("iris")
-    seq, ref = states(args.steps)
+    seq = states(args.steps)
     for name in ("sanm", "geometric"):
         ctrl = make_controller(name, cfg, veh)
-        time_controller(ctrl, seq[:500], ref)  # warm-up
-        dts = time_controller(ctrl, seq, ref) * 1e6
+        time_controller(ctrl, seq[:500])  # warm-up
+        dts = time_controller(ctrl, seq) * 1e6
         print(f"{name:<10} median {np.median(dts):6.1f} us  p99 {np.percentile(dts, 99):6.1f} us  ({len(dts)} steps)")
 
 
