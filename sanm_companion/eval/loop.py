@@ -47,6 +47,9 @@ class RecordedRun:
         diverged_reason: "" or why the run stopped early.
         max_norm_W_x, max_norm_W_R: largest Frobenius norm of the weight matrices over the
             flight (0 for the baselines).
+        max_row_norm_W_x, max_row_norm_W_R: largest norm of one axis' weight vector (a row)
+            over the flight, per axis, (3,) lists: what the projection bounds ``r_w_x``,
+            ``r_w_R`` limit.
         max_abs_estimates: largest absolute value over the flight, per estimate key
             (``m_bar_kg``, ``J_bar_kg_m2``, ``phi_x_bar_m_s2``, ``phi_R_bar_rad_s2``), per axis, lists.
         min_estimates: smallest value per estimate key and axis, lists.
@@ -60,6 +63,8 @@ class RecordedRun:
     diverged_reason: str
     max_norm_W_x: float
     max_norm_W_R: float
+    max_row_norm_W_x: list
+    max_row_norm_W_R: list
     max_abs_estimates: dict
     min_estimates: dict
     final_estimates: dict
@@ -105,6 +110,8 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
     Rc_log = np.empty((n_ctrl, 3, 3))
     sat_log = np.zeros(n_ctrl, dtype=bool)
     max_wx = max_wr = 0.0
+    row_wx = np.zeros(3)
+    row_wr = np.zeros(3)
     ext_max: dict[str, np.ndarray] = {}
     ext_min: dict[str, np.ndarray] = {}
 
@@ -152,8 +159,12 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
             R_log[k] = meas.R
             Rc_log[k] = out.R_c
             sat_log[k] = out.saturated
-            max_wx = max(max_wx, float(np.linalg.norm(st.W_x)))
-            max_wr = max(max_wr, float(np.linalg.norm(st.W_R)))
+            rx = np.linalg.norm(st.W_x, axis=1)
+            rr = np.linalg.norm(st.W_R, axis=1)
+            np.maximum(row_wx, rx, out=row_wx)
+            np.maximum(row_wr, rr, out=row_wr)
+            max_wx = max(max_wx, float(math.sqrt(rx @ rx)))
+            max_wr = max(max_wr, float(math.sqrt(rr @ rr)))
             if k % estimate_every == 0:
                 track(ctrl.estimates(st))
             k += 1
@@ -190,6 +201,7 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
     return RecordedRun(
         t_s=t_log[:k].copy(), e_x_m=e_log[:k].copy(), metrics=m, diverged_reason=diverged_reason,
         max_norm_W_x=max_wx, max_norm_W_R=max_wr,
+        max_row_norm_W_x=row_wx.tolist(), max_row_norm_W_R=row_wr.tolist(),
         max_abs_estimates={key: v.tolist() for key, v in ext_max.items()},
         min_estimates={key: v.tolist() for key, v in ext_min.items()},
         final_estimates={key: np.atleast_1d(np.asarray(v, dtype=float)).tolist()

@@ -304,19 +304,25 @@ def write_markdown(path: Path, suite, summary: dict, meta: dict, chart_names: li
         L.append("")
     if summary["long"]:
         L += ["## Long run", "",
-              "| controller | flown s | RMSE m | max error m | max \\|W_x\\| | max \\|W_R\\| | "
-              "m_bar range kg | max \\|phi_x_bar\\| m/s^2 | max \\|phi_R_bar\\| rad/s^2 | diverged |",
-              "|---|---:|---:|---:|---:|---:|---|---:|---:|---|"]
+              "Weight norms: Frobenius norm of the (3, l) matrix, and the largest norm of one axis' row "
+              "(what the projection bound r_w limits). Estimate ranges are over the whole flight.", "",
+              "| controller | flown s | RMSE m | max error m | max \\|W_x\\| (row, r_w_x) | "
+              "max \\|W_R\\| (row, r_w_R) | m_bar range kg (true) | J_bar / J_true range | "
+              "max \\|phi_x_bar\\| m/s^2 | max \\|phi_R_bar\\| rad/s^2 | max attitude error deg | diverged |",
+              "|---|---:|---:|---:|---:|---:|---|---|---:|---:|---:|---|"]
         for r in summary["long"]:
             if r["status"] != "ok":
                 L.append(f"| {r['controller']} | failed: {r.get('error')} | | | | | | | | |")
                 continue
             mn, mx = r["min_estimates"], r["max_abs_estimates"]
-            m_rng = f"{min(mn['m_bar_kg']):.3f} .. {max(mx['m_bar_kg']):.3f}"
-            L.append(f"| {r['controller']} | {r['sim_time_s']:.1f} | {_f(r['rmse_pos_m'])} | "
-                     f"{_f(r['max_pos_err_m'])} | {r['max_norm_W_x']:.3f} | {r['max_norm_W_R']:.3f} | "
-                     f"{m_rng} | {max(mx['phi_x_bar_m_s2']):.3f} | {max(mx['phi_R_bar_rad_s2']):.3f} | "
-                     f"{'YES: ' + r['diverged_reason'] if r['diverged'] else 'no'} |")
+            m_rng = f"{min(mn['m_bar_kg']):.3f} .. {max(mx['m_bar_kg']):.3f} ({r.get('truth_mass_kg', math.nan):.3f})"
+            Jt = np.asarray(r.get("truth_inertia_diag_kg_m2") or [math.nan] * 3)
+            J_rng = f"{min(np.asarray(mn['J_bar_kg_m2']) / Jt):.2f} .. {max(np.asarray(mx['J_bar_kg_m2']) / Jt):.2f}"
+            L.append(f"| {r['controller']} | {r['sim_time_s']:.1f} | {_g(r['rmse_pos_m'])} | "
+                     f"{_g(r['max_pos_err_m'])} | {r['max_norm_W_x']:.3f} ({max(r['max_row_norm_W_x']):.3f}, "
+                     f"{r['r_w_x']:g}) | {r['max_norm_W_R']:.3f} ({max(r['max_row_norm_W_R']):.3f}, {r['r_w_R']:g}) | "
+                     f"{m_rng} | {J_rng} | {max(mx['phi_x_bar_m_s2']):.3f} | {max(mx['phi_R_bar_rad_s2']):.3f} | "
+                     f"{_f(r.get('max_att_deg'), '.2f')} | {'YES: ' + r['diverged_reason'] if r['diverged'] else 'no'} |")
         n0 = summary["long"][0].get("noise") or {}
         L += ["", "State noise (1 sigma): " + ", ".join(f"{k} {v:g}" for k, v in n0.items()), ""]
     L += ["## Targets", ""]

@@ -164,6 +164,10 @@ def _execute(job: Job) -> dict:
                 "rmse_pos_m": _num(m.rmse_pos_m), "max_pos_err_m": _num(m.max_pos_err_m),
                 "rmse_att_deg": _num(m.rmse_att_deg), "max_att_deg": _num(m.max_att_deg),
                 "max_norm_W_x": rec.max_norm_W_x, "max_norm_W_R": rec.max_norm_W_R,
+                "max_row_norm_W_x": rec.max_row_norm_W_x, "max_row_norm_W_R": rec.max_row_norm_W_R,
+                "r_w_x": scn.controller_config.sanm.r_w_x, "r_w_R": scn.controller_config.sanm.r_w_R,
+                "truth_mass_kg": float(scn.vehicle.mass_kg),
+                "truth_inertia_diag_kg_m2": [float(v) for v in scn.vehicle.inertia_diag_kg_m2],
                 "max_abs_estimates": rec.max_abs_estimates, "min_estimates": rec.min_estimates,
                 "final_estimates": rec.final_estimates}
     raise ValueError(f"unknown job kind {job.kind!r}")

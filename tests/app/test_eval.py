@@ -300,3 +300,31 @@ def test_summary_ratios_targets_and_lost_attitude(tmp_path):
     nd = t["no divergence"]
     assert not nd["met"] and "moment_sine/sanm" in nd["detail"]  # 120 deg: turned over
     assert s["scenarios"]["moment_sine"]["sanm"]["lost_attitude"] == 1
+
+
+def test_long_job_reports_bounded_weights_and_renders(tmp_path):
+    """The --long job, cut to 1.5 s: weight norms within the projection bounds, estimates
+    reported, and the report's long-run table written."""
+    import dataclasses
+
+    from sanm_companion.eval.report import write_all
+    from sanm_companion.eval.runner import build_jobs
+
+    suite = load_suite("default")
+    job = next(j for j in build_jobs(suite, long=True) if j.kind == "long")
+    job = dataclasses.replace(job, duration_s=1.5)
+    r = execute(job)
+    assert r["status"] == "ok", r.get("traceback")
+    assert r["sim_time_s"] == pytest.approx(1.5) and not r["diverged"]
+    assert 0.0 < max(r["max_row_norm_W_x"]) <= r["r_w_x"] + 1e-9
+    assert 0.0 < max(r["max_row_norm_W_R"]) <= r["r_w_R"] + 1e-9
+    assert r["max_norm_W_x"] >= max(r["max_row_norm_W_x"])
+    assert r["max_norm_W_x"] <= math.sqrt(3.0) * max(r["max_row_norm_W_x"]) + 1e-12
+    for key in ("m_bar_kg", "J_bar_kg_m2", "phi_x_bar_m_s2", "phi_R_bar_rad_s2"):
+        assert len(r["max_abs_estimates"][key]) == 3
+    small = dataclasses.replace(suite, scenarios=suite.scenarios[:0], scenario_names=(),
+                                disturbance_scenarios=(), convergence=())
+    write_all(tmp_path, small, [r], {"jobs": 1, "wall_time_s": 0.0})
+    md = (tmp_path / "results.md").read_text()
+    assert "## Long run" in md
+    assert "| sanm | 1.5 |" in md
