@@ -74,7 +74,7 @@ along it.
 
 from __future__ import annotations
 
-import dataclasses
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Optional, Protocol, Tuple
@@ -125,13 +125,37 @@ def _poly_derivs(coef: np.ndarray, n: int) -> list[np.ndarray]:
 _S_DERIVS = _poly_derivs(_S_COEF, 5)                 # s, s', ..., s^(5)
 # G(tau) = integral_0^tau s(u) du (degree 10); G' = s.
 _G_COEF = np.concatenate([[0.0], _S_COEF / np.arange(1, len(_S_COEF) + 1)])
+# The same coefficients as Python floats, highest power first (Horner order), so the
+# per-sample evaluation does no numpy scalar work.
+_S_DERIVS_DESC = tuple(tuple(float(c) for c in d[::-1]) for d in _S_DERIVS)
+_G_DESC = tuple(float(c) for c in _G_COEF[::-1])
 
 
-def _horner(coef: np.ndarray, x: float) -> float:
+def _horner_desc(coef_desc: Tuple[float, ...], x: float) -> float:
+    """Polynomial with coefficients highest power first, at ``x`` (Horner's scheme)."""
     acc = 0.0
-    for c in coef[::-1]:
-        acc = acc * x + float(c)
+    for c in coef_desc:
+        acc = acc * x + c
     return acc
+
+
+def _profile4(tau: float) -> Tuple[float, float, float, float]:
+    """``(s, ds, d2s, d3s)`` (derivatives in tau) at ``tau``, clamped as :func:`rest_to_rest_profile`."""
+    if tau <= 0.0:
+        return (0.0, 0.0, 0.0, 0.0)
+    if tau >= 1.0:
+        return (1.0, 0.0, 0.0, 0.0)
+    d0, d1, d2, d3 = _S_DERIVS_DESC[:4]
+    a0 = a1 = a2 = a3 = 0.0
+    for c in d0:
+        a0 = a0 * tau + c
+    for c in d1:
+        a1 = a1 * tau + c
+    for c in d2:
+        a2 = a2 * tau + c
+    for c in d3:
+        a3 = a3 * tau + c
+    return a0, a1, a2, a3
 
 
 def rest_to_rest_profile(tau: float) -> Tuple[float, float, float, float, float]:
@@ -149,7 +173,8 @@ def rest_to_rest_profile(tau: float) -> Tuple[float, float, float, float, float]
         return (0.0, 0.0, 0.0, 0.0, 0.0)
     if tau >= 1.0:
         return (1.0, 0.0, 0.0, 0.0, 0.0)
-    return tuple(_horner(_S_DERIVS[k], tau) for k in range(5))  # type: ignore[return-value]
+    s0, s1, s2, s3 = _profile4(tau)
+    return (s0, s1, s2, s3, _horner_desc(_S_DERIVS_DESC[4], tau))
 
 
 def heading_from_yaw(psi_rad: float, psi_dot_rad_s: float, psi_ddot_rad_s2: float
@@ -169,6 +194,15 @@ def heading_from_yaw(psi_rad: float, psi_dot_rad_s: float, psi_ddot_rad_s2: floa
     b1d = np.array([c, s, 0.0])
     perp = np.array([-s, c, 0.0])
     return b1d, psi_dot_rad_s * perp, psi_ddot_rad_s2 * perp - psi_dot_rad_s ** 2 * b1d
+
+
+def _heading_lists(psi: float, psi_d: float, psi_dd: float) -> Tuple[list, list, list]:
+    """:func:`heading_from_yaw` as three lists of 3 floats (the same operations, scalar)."""
+    c, s = math.cos(psi), math.sin(psi)
+    ms = -s
+    pd2 = psi_d ** 2
+    return ([c, s, 0.0], [psi_d * ms, psi_d * c, psi_d * 0.0],
+            [psi_dd * ms - pd2 * c, psi_dd * c - pd2 * s, psi_dd * 0.0 - pd2 * 0.0])
 
 
 def _vec3(name: str, value) -> np.ndarray:
@@ -209,6 +243,16 @@ def _make_sample(t_s: float, x, v, a, j, s, psi: float, psi_d: float, psi_dd: fl
     b1d, b1d_dot, b1d_ddot = heading_from_yaw(psi, psi_d, psi_dd)
     return TrajectorySample(t_s=t_s, x_ned_m=x, v_ned_m_s=v, a_ned_m_s2=a, j_ned_m_s3=j,
                             s_ned_m_s4=s, b1d=b1d, b1d_dot=b1d_dot, b1d_ddot=b1d_ddot)
+
+
+def _sample_from_lists(t_s: float, x, v, a, j, s, psi: float, psi_d: float, psi_dd: float
+                       ) -> TrajectorySample:
+    """A :class:`TrajectorySample` from five 3-element float lists (NED) and the yaw terms."""
+    b1d, b1d_dot, b1d_ddot = _heading_lists(psi, psi_d, psi_dd)
+    arr = np.array
+    return TrajectorySample(t_s=t_s, x_ned_m=arr(x), v_ned_m_s=arr(v), a_ned_m_s2=arr(a),
+                            j_ned_m_s3=arr(j), s_ned_m_s4=arr(s), b1d=arr(b1d),
+                            b1d_dot=arr(b1d_dot), b1d_ddot=arr(b1d_ddot))
 
 
 # --------------------------------------------------------------------------- hover
@@ -307,24 +351,34 @@ def _warp(t: float, ramp_s: float, duration_s: float) -> Tuple[float, float, flo
         return (T - T_r, 0.0, 0.0, 0.0, 0.0)
     if t < T_r:  # ramp-up: sigma = T_r G(t/T_r), sigma^(k) = s^(k-1)(tau) / T_r^(k-1)
         tau = t / T_r
-        s0, s1, s2, s3, _ = rest_to_rest_profile(tau)
-        return (T_r * _horner(_G_COEF, tau), s0, s1 / T_r, s2 / T_r ** 2, s3 / T_r ** 3)
+        s0, s1, s2, s3 = _profile4(tau)
+        return (T_r * _horner_desc(_G_DESC, tau), s0, s1 / T_r, s2 / T_r ** 2, s3 / T_r ** 3)
     if t > T - T_r:  # ramp-down: sigma = (T - T_r) - T_r G((T - t)/T_r)
         tau = (T - t) / T_r
-        s0, s1, s2, s3, _ = rest_to_rest_profile(tau)
-        return (T - T_r - T_r * _horner(_G_COEF, tau), s0, -s1 / T_r, s2 / T_r ** 2, -s3 / T_r ** 3)
+        s0, s1, s2, s3 = _profile4(tau)
+        return (T - T_r - T_r * _horner_desc(_G_DESC, tau), s0, -s1 / T_r, s2 / T_r ** 2, -s3 / T_r ** 3)
     return (t - 0.5 * T_r, 1.0, 0.0, 0.0, 0.0)
 
 
-def _chain(p, w) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """x^(k)(t) of x = p(sigma(t)) from p^(k)(sigma) (k = 0..4) and w = sigma^(k) (k = 0..4)."""
+def _chain(p, w) -> Tuple[list, list, list, list, list]:
+    """x^(k)(t) of x = p(sigma(t)) from p^(k)(sigma) (k = 0..4) and w = sigma^(k) (k = 0..4).
+
+    ``p``: five sequences of 3 floats (NED: position and its 1st-4th derivatives in pattern
+    time); ``w``: five floats. Returns five lists of 3 floats (m, m/s, ..., m/s^4), the
+    Faa di Bruno sums of the module docstring evaluated component by component.
+    """
     p0, p1, p2, p3, p4 = p
     _, w1, w2, w3, w4 = w
-    return (p0,
-            p1 * w1,
-            p2 * w1 ** 2 + p1 * w2,
-            p3 * w1 ** 3 + 3.0 * p2 * w1 * w2 + p1 * w3,
-            p4 * w1 ** 4 + 6.0 * p3 * w1 ** 2 * w2 + p2 * (3.0 * w2 ** 2 + 4.0 * w1 * w3) + p1 * w4)
+    w1_2, w1_3, w1_4 = w1 ** 2, w1 ** 3, w1 ** 4
+    k4 = 3.0 * w2 ** 2 + 4.0 * w1 * w3
+    v, a, j, s = [], [], [], []
+    for i in (0, 1, 2):
+        q1, q2, q3 = p1[i], p2[i], p3[i]
+        v.append(q1 * w1)
+        a.append(q2 * w1_2 + q1 * w2)
+        j.append(q3 * w1_3 + 3.0 * q2 * w1 * w2 + q1 * w3)
+        s.append(p4[i] * w1_4 + 6.0 * q3 * w1_2 * w2 + q2 * k4 + q1 * w4)
+    return list(p0), v, a, j, s
 
 
 def _path_yaw(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> Tuple[float, float, float]:
@@ -354,7 +408,7 @@ def _pattern_sample(t: float, pattern, ramp_s: float, duration_s: float, yaw_mod
     else:
         psi, q1, q2 = _path_yaw(p[1], p[2], p[3])
         psi_d, psi_dd = q1 * w[1], q2 * w[1] ** 2 + q1 * w[2]
-    return _make_sample(t, x, v, a, j, s, psi, psi_d, psi_dd)
+    return _sample_from_lists(t, x, v, a, j, s, psi, psi_d, psi_dd)
 
 
 def _check_pattern_timing(self) -> None:
@@ -407,6 +461,7 @@ class Circle:
     direction: str = "clockwise"
     ramp_s: float = 0.0
     duration_s: float = math.inf
+    _k: Tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center_ned_m", _vec3("center_ned_m", self.center_ned_m))
@@ -415,6 +470,11 @@ class Circle:
         if self.direction not in DIRECTIONS:
             raise ValueError(f"direction: {self.direction!r} is not one of {DIRECTIONS}")
         _check_pattern_timing(self)
+        # Per-sample constants of _pattern: omega, centre (floats), r omega^k with signs.
+        om, r = self.omega_rad_s, self.radius_m
+        cx, cy, cz = (float(c) for c in self.center_ned_m)
+        object.__setattr__(self, "_k", (om, cx, cy, cz, r, r * om, -r * om ** 2, -r * om ** 3,
+                                        r * om ** 4))
 
     @property
     def omega_rad_s(self) -> float:
@@ -423,14 +483,14 @@ class Circle:
         return d * 2.0 * math.pi / self.period_s
 
     def _pattern(self, theta: float):
-        om = self.omega_rad_s
+        """Position and its 1st-4th derivatives in pattern time ``theta`` (s): five [3] NED lists."""
+        om, cx, cy, cz, r, k1, k2, k3, k4 = self._k
         ang = self.phase_rad + om * theta
         c, s = math.cos(ang), math.sin(ang)
-        r = self.radius_m
-        e = np.array([c, s, 0.0])          # radial
-        n = np.array([-s, c, 0.0])         # d/d ang of e
-        p0 = self.center_ned_m + r * e
-        return (p0, r * om * n, -r * om ** 2 * e, -r * om ** 3 * n, r * om ** 4 * e)
+        ms = -s
+        # radial e = (c, s, 0), tangent n = de/d(ang) = (-s, c, 0)
+        return ([cx + r * c, cy + r * s, cz + r * 0.0], [k1 * ms, k1 * c, k1 * 0.0],
+                [k2 * c, k2 * s, k2 * 0.0], [k3 * ms, k3 * c, k3 * 0.0], [k4 * c, k4 * s, k4 * 0.0])
 
     def sample(self, t_s: float) -> TrajectorySample:
         """Desired state at ``t_s`` (s); arrays (3,) NED in m, m/s, m/s^2, m/s^3, m/s^4."""
@@ -470,6 +530,7 @@ class Figure8:
     yaw_mode: str = "fixed"
     ramp_s: float = 0.0
     duration_s: float = math.inf
+    _k: Tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center_ned_m", _vec3("center_ned_m", self.center_ned_m))
@@ -480,6 +541,15 @@ class Figure8:
             _finite(f"amplitude_m[{i}]", a, positive=True)
         object.__setattr__(self, "amplitude_m", amp)
         _check_pattern_timing(self)
+        # Per-sample constants of _pattern: omega, 2 omega, centre (floats), and the
+        # amplitudes of the k-th derivatives, a_x omega^k and a_y (2 omega)^k with signs.
+        om = self.omega_rad_s
+        o2 = 2.0 * om
+        ax, ay = amp
+        cx, cy, cz = (float(c) for c in self.center_ned_m)
+        object.__setattr__(self, "_k", (
+            om, 2 * om, cx, cy, cz, ax, ay, ax * om, ay * o2, -ax * om ** 2, -ay * o2 ** 2,
+            -ax * om ** 3, -ay * o2 ** 3, ax * om ** 4, ay * o2 ** 4))
 
     @property
     def omega_rad_s(self) -> float:
@@ -487,17 +557,13 @@ class Figure8:
         return 2.0 * math.pi / self.period_s
 
     def _pattern(self, theta: float):
-        om = self.omega_rad_s
-        ax, ay = self.amplitude_m
-        s1, c1 = math.sin(om * theta), math.cos(om * theta)
-        s2, c2 = math.sin(2 * om * theta), math.cos(2 * om * theta)
-        cx, cy, cz = self.center_ned_m
-        o2 = 2.0 * om
-        return (np.array([cx + ax * s1, cy + ay * s2, cz]),
-                np.array([ax * om * c1, ay * o2 * c2, 0.0]),
-                np.array([-ax * om ** 2 * s1, -ay * o2 ** 2 * s2, 0.0]),
-                np.array([-ax * om ** 3 * c1, -ay * o2 ** 3 * c2, 0.0]),
-                np.array([ax * om ** 4 * s1, ay * o2 ** 4 * s2, 0.0]))
+        """Position and its 1st-4th derivatives in pattern time ``theta`` (s): five [3] NED lists."""
+        om, om2, cx, cy, cz, ax, ay, kx1, ky1, kx2, ky2, kx3, ky3, kx4, ky4 = self._k
+        a1, a2 = om * theta, om2 * theta
+        s1, c1 = math.sin(a1), math.cos(a1)
+        s2, c2 = math.sin(a2), math.cos(a2)
+        return ([cx + ax * s1, cy + ay * s2, cz], [kx1 * c1, ky1 * c2, 0.0],
+                [kx2 * s1, ky2 * s2, 0.0], [kx3 * c1, ky3 * c2, 0.0], [kx4 * s1, ky4 * s2, 0.0])
 
     def sample(self, t_s: float) -> TrajectorySample:
         """Desired state at ``t_s`` (s); arrays (3,) NED in m, m/s, m/s^2, m/s^3, m/s^4."""
@@ -565,11 +631,9 @@ class Sequence:
         raise KeyError(name)
 
     def _index(self, t: float) -> int:
-        k = 0
-        for i, t0 in enumerate(self._starts_s):
-            if t >= t0:
-                k = i
-        return k
+        """Index of the last segment starting at or before ``t`` (0 before the start)."""
+        k = bisect.bisect_right(self._starts_s, t) - 1
+        return k if k > 0 else 0
 
     def phase_at(self, t_s: float) -> str:
         """Name of the segment flown at ``t_s`` (s), or ``"hold"`` strictly after the end."""
@@ -590,7 +654,10 @@ class Sequence:
                                     b1d_ddot=_zeros3())
         k = self._index(t)
         smp = self.segments[k][1].sample(t - self._starts_s[k])
-        return dataclasses.replace(smp, t_s=t)
+        return TrajectorySample(t_s=t, x_ned_m=smp.x_ned_m, v_ned_m_s=smp.v_ned_m_s,
+                                a_ned_m_s2=smp.a_ned_m_s2, j_ned_m_s3=smp.j_ned_m_s3,
+                                s_ned_m_s4=smp.s_ned_m_s4, b1d=smp.b1d, b1d_dot=smp.b1d_dot,
+                                b1d_ddot=smp.b1d_ddot)
 
 
 def _yaw_of(b1d: np.ndarray) -> float:
