@@ -344,7 +344,7 @@ def write_charts(out_dir: Path, suite, summary: dict, results: list[dict]) -> li
     names = []
     variants = [v.name for v in suite.controllers]
     scen = list(suite.scenario_names)
-    fig, ax = plt.subplots(figsize=(max(8.0, 1.1 * len(scen) * max(1, len(variants)) / 3), 4.8))
+    fig, ax = plt.subplots(figsize=(min(16.0, max(8.0, 0.16 * len(scen) * max(1, len(variants)))), 5.2))
     w = 0.8 / max(1, len(variants))
     x = np.arange(len(scen))
     cmap = plt.get_cmap("tab10")
