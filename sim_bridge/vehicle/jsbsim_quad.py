@@ -103,6 +103,7 @@ class JSBSimQuad:
         self._dt = 1.0 / self.physics_rate_hz
         self.seed = int(seed)
         self.initial_position_ned_m = x0
+        self._x0_ne = (float(x0[0]), float(x0[1]))   # Python floats for truth()
         self.initial_yaw_rad = float(initial_yaw_rad)
         self.on_ground_at_start = bool(on_ground)
 
@@ -257,6 +258,7 @@ class JSBSimQuad:
 
         n = self.n_rotors
         self._rotor_nodes = [self._node(f"external_reactions/rotor{i}/magnitude") for i in range(n)]
+        self._rotor_setters = tuple(node.set_double_value for node in self._rotor_nodes)
         self._yaw_node = self._node("external_reactions/yaw/magnitude-lbsft")
         self._fx, self._fy, self._fz = (self._node(f"external_reactions/dist_force/{c}") for c in "xyz")
         self._fmag = self._node("external_reactions/dist_force/magnitude")
@@ -277,19 +279,23 @@ class JSBSimQuad:
             "atmosphere/total-wind-north-fps", "atmosphere/total-wind-east-fps", "atmosphere/total-wind-down-fps",
             "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
         )]
+        self._truth_getters = tuple(node.get_double_value for node in self._truth_nodes)
         self._contacts_frd_m = (np.array(p.ground.positions_frd_m, dtype=float)
                                 if p.ground is not None else np.zeros((0, 3)))
+        self._contacts_tuples = tuple(tuple(float(c) for c in row) for row in self._contacts_frd_m)
 
         # Disturbance bookkeeping: which parts change with time, and discrete events.
         self._force_prof = dist.force_ned_N
         self._moment_prof = dist.moment_frd_Nm
         self._force_live = not self._force_prof.is_zero and not self._force_prof.is_constant_in_time
         self._moment_live = not self._moment_prof.is_zero and not self._moment_prof.is_constant_in_time
+        self._profiles_live = self._force_live or self._moment_live
         self._gusts = dist.gusts
         self._payload_state = [ev.kind == "drop" for ev in dist.payloads]
         events = sorted({ev.time_s for ev in dist.payloads} | {e.start_s for e in dist.motor_efficiency})
         self._event_times = [t for t in events if t > 0.0]
         self._eff = self._efficiencies_at(0.0)
+        self._rotor_static = self._rotor_constants()
         self._force_now = (0.0, 0.0, 0.0)
         self._moment_now = (0.0, 0.0, 0.0)
         self._fmag.set_double_value(1.0)
@@ -363,6 +369,13 @@ class JSBSimQuad:
         self._gust_nodes[1].set_double_value(ge / FT_M)
         self._gust_nodes[2].set_double_value(gd / FT_M)
 
+    def _rotor_constants(self) -> list[tuple]:
+        """Per rotor: ((a, k1, k2) speeding up, (a, k1, k2) slowing down), each followed by
+        (efficiency now, yaw sign, thrust-node setter), for :meth:`step`."""
+        up, down = self._up, self._down
+        return [((up.a, up.k1, up.k2, e, ysi, setter), (down.a, down.k1, down.k2, e, ysi, setter))
+                for e, ysi, setter in zip(self._eff, self._yaw_sign, self._rotor_setters)]
+
     def _set_rotor_forces(self, mean_w2: list[float]) -> None:
         cT = self._cT_lbf
         eff = self._eff
@@ -392,102 +405,120 @@ class JSBSimQuad:
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
         u = np.asarray(motor_cmd, dtype=float)
-        if u.shape != (self.n_rotors,):
-            raise ValueError(f"motor_cmd must have shape ({self.n_rotors},), got {u.shape}")
+        n = self.n_rotors
+        if u.shape != (n,):
+            raise ValueError(f"motor_cmd must have shape ({n},), got {u.shape}")
         ul = u.tolist()
         # NaN fails every comparison, so one chained test catches NaN, Inf and range.
-        if not all(0.0 <= x <= 1.0 for x in ul):
-            if not np.all(np.isfinite(u)):
-                raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
-            raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
+        for x in ul:
+            if not 0.0 <= x <= 1.0:
+                if not np.all(np.isfinite(u)):
+                    raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
+                raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
         om = self._omega_max
         wc = [x * om for x in ul]
         self._cmd = wc
-        run = self._fdm.run
-        up, down = self._up, self._down
-        ua, uk1, uk2 = up.a, up.k1, up.k2
-        da, dk1, dk2 = down.a, down.k1, down.k2
+        # Under a held command each rotor speed moves monotonically towards it and never
+        # crosses it, so the lag branch (up/down) is fixed for the whole call (where
+        # w0 == c both branches give w1 = c and mean w^2 = c^2); the per-step arithmetic
+        # is the one of motors.motor_step, in the same order.
         cT = self._cT_lbf
         cM = self._cM_lbfft
-        ys = self._yaw_sign
-        nodes = self._rotor_nodes
-        yaw_node = self._yaw_node
+        set_yaw = self._yaw_node.set_double_value
+        run = self._fdm.run
         dt = self._dt
-        n = self.n_rotors
-        rng = range(n)
+        profiles_live = self._profiles_live
+        gusts = bool(self._gusts)
+        events = self._event_times
+        w0 = self._w_end
+        # (c, c^2, 2c, a, k1, k2, efficiency, yaw sign, setter) per rotor
+        rotors = [(c, c * c, 2.0 * c, *(su if w - c < 0.0 else sd))
+                  for c, w, (su, sd) in zip(wc, w0, self._rotor_static)]
+        k = self._k
         for _ in range(int(n_steps)):
-            t_next = (self._k + 1) * dt
-            if self._event_times and t_next >= self._event_times[0] - 1e-12:
-                while self._event_times and t_next >= self._event_times[0] - 1e-12:
-                    self._event_times.pop(0)
-                self._eff = self._efficiencies_at(t_next + 1e-12)
-                self._apply_payloads(t_next + 1e-12)
-            eff = self._eff
-            w0 = self._w_end
-            w1 = [0.0] * n
+            if events or profiles_live or gusts:
+                t_next = (k + 1) * dt
+                if events and t_next >= events[0] - 1e-12:
+                    while events and t_next >= events[0] - 1e-12:
+                        events.pop(0)
+                    self._eff = self._efficiencies_at(t_next + 1e-12)
+                    self._rotor_static = self._rotor_constants()
+                    self._apply_payloads(t_next + 1e-12)
+                    rotors = [(c, c * c, 2.0 * c, *(su if w - c < 0.0 else sd))
+                              for c, w, (su, sd) in zip(wc, w0, self._rotor_static)]
+                if profiles_live:
+                    self._apply_profiles(t_next)
+                elif gusts:
+                    self._apply_gusts(t_next)
+            w1 = []
             yaw = 0.0
-            for i in rng:
-                c = wc[i]
-                d = w0[i] - c
-                if d < 0.0:
-                    w1[i] = c + d * ua
-                    m2 = c * c + 2.0 * c * d * uk1 + d * d * uk2
-                else:
-                    w1[i] = c + d * da
-                    m2 = c * c + 2.0 * c * d * dk1 + d * d * dk2
-                m2 *= eff[i]
-                nodes[i].set_double_value(cT * m2)
-                yaw += ys[i] * m2
-            yaw_node.set_double_value(cM * yaw)
-            if self._force_live or self._moment_live:
-                self._apply_profiles(t_next)
-            elif self._gusts:
-                self._apply_gusts(t_next)
+            for (c, cc, c2, a, k1, k2, e, ysi, setter), w in zip(rotors, w0):
+                d = w - c
+                w1.append(c + d * a)
+                m2 = (cc + c2 * d * k1 + d * d * k2) * e
+                setter(cT * m2)
+                yaw += ysi * m2
+            set_yaw(cM * yaw)
             run()
-            self._k += 1
+            k += 1
+            self._k = k
             self._w_now = w0
             self._w_end = w1
+            w0 = w1
 
     # ------------------------------------------------------------------ truth
     def truth(self) -> VehicleTruth:
         """The true state now (see :class:`VehicleTruth`), SI NED/FRD."""
         if self._fdm is None:
             raise RuntimeError("JSBSimQuad.truth before start()")
-        v = [n.get_double_value() for n in self._truth_nodes]
-        lat, lon, r_ft, h_ft = v[0], v[1], v[2], v[3]
+        (lat, lon, r_ft, h_ft, vn, ve, vd, p, q, r, fbx, fby, fbz, m_sl, ixx, iyy, izz, g_ft,
+         wn, we, wd, phi, theta, psi) = [get() for get in self._truth_getters]
         r_m = r_ft * FT_M
-        x0 = self.initial_position_ned_m
-        phi, theta, psi = v[21], v[22], v[23]
         # R = Rz(psi) Ry(theta) Rx(phi) (body FRD -> NED) and its quaternion, from JSBSim's
         # Euler angles (cheaper than get_Tl2b(); exact away from theta = +-90 deg, where the
         # angles lose about 1e-8 rad).
         cph, sph = math.cos(phi), math.sin(phi)
         cth, sth = math.cos(theta), math.sin(theta)
         cps, sps = math.cos(psi), math.sin(psi)
-        R = np.array([
-            [cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps],
-            [cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps],
-            [-sth, sph * cth, cph * cth],
-        ])
+        r00, r01, r02 = cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps
+        r10, r11, r12 = cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps
+        r20, r21, r22 = -sth, sph * cth, cph * cth
+        R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
         c1, s1 = math.cos(0.5 * phi), math.sin(0.5 * phi)
         c2, s2 = math.cos(0.5 * theta), math.sin(0.5 * theta)
         c3, s3 = math.cos(0.5 * psi), math.sin(0.5 * psi)
         qw = c1 * c2 * c3 + s1 * s2 * s3
-        qv = [qw, s1 * c2 * c3 - c1 * s2 * s3, c1 * s2 * c3 + s1 * c2 * s3, c1 * c2 * s3 - s1 * s2 * c3]
+        qx = s1 * c2 * c3 - c1 * s2 * s3
+        qy = c1 * s2 * c3 + s1 * c2 * s3
+        qz = c1 * c2 * s3 - s1 * s2 * c3
         if qw < 0.0:
-            qv = [-a for a in qv]
-        mass_kg = v[13] * SLUG_KG
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        mass_kg = m_sl * SLUG_KG
         k_f = LBF_N / mass_kg
-        f_sp = [v[10] * k_f, v[11] * k_f, v[12] * k_f]
-        g = v[17] * FT_M
-        acc = R @ f_sp
-        acc[2] += g
-        x = [x0[0] + lat * r_m, x0[1] + lon * r_m * math.cos(lat), -h_ft * FT_M]
-        flat = np.array(x + [a * FT_M for a in v[4:7]] + v[7:10] + f_sp + qv
-                        + [a * _SLUGFT2_KGM2 for a in v[14:17]] + [a * FT_M for a in v[18:21]]
-                        + list(self._force_now) + list(self._moment_now) + self._w_now)
+        f0, f1, f2 = fbx * k_f, fby * k_f, fbz * k_f
+        x0n, x0e = self._x0_ne
+        xd = -h_ft * FT_M
         # Weight on the gear: any contact point at or below the ground plane (down >= 0).
-        wow = bool(self._contacts_frd_m.size) and bool(np.any(x[2] + self._contacts_frd_m @ R[2] > -1e-6))
+        wow = False
+        for cx, cy, cz in self._contacts_tuples:
+            if xd + (cx * r20 + cy * r21 + cz * r22) > -1e-6:
+                wow = True
+                break
+        S = _SLUGFT2_KGM2
+        flat = np.array([
+            x0n + lat * r_m, x0e + lon * r_m * math.cos(lat), xd,      # 0:3 x
+            vn * FT_M, ve * FT_M, vd * FT_M,                           # 3:6 v
+            p, q, r,                                                   # 6:9 Omega
+            f0, f1, f2,                                                # 9:12 specific force
+            qw, qx, qy, qz,                                            # 12:16 q
+            ixx * S, iyy * S, izz * S,                                 # 16:19 J
+            wn * FT_M, we * FT_M, wd * FT_M,                           # 19:22 wind
+            *self._force_now, *self._moment_now,                       # 22:25, 25:28
+            r00 * f0 + r01 * f1 + r02 * f2,                            # 28:31 R f + g e3
+            r10 * f0 + r11 * f1 + r12 * f2,
+            r20 * f0 + r21 * f1 + r22 * f2 + g_ft * FT_M,
+            *self._w_now,                                              # 31: rotor speeds
+        ])
         return VehicleTruth(
             t_s=self._k * self._dt,
             x_ned_m=flat[0:3],
@@ -496,12 +527,12 @@ class JSBSimQuad:
             q_wxyz=flat[12:16],
             Omega_frd_rad_s=flat[6:9],
             specific_force_frd_m_s2=flat[9:12],
-            accel_ned_m_s2=acc,
-            omega_rotor_rad_s=flat[28:],
+            accel_ned_m_s2=flat[28:31],
+            omega_rotor_rad_s=flat[31:],
             force_dist_ned_N=flat[22:25],
             moment_dist_frd_Nm=flat[25:28],
             wind_ned_m_s=flat[19:22],
-            mass_kg=float(mass_kg),
+            mass_kg=mass_kg,
             inertia_diag_kg_m2=flat[16:19],
             on_ground=wow,
         )
