@@ -37,7 +37,7 @@ Relative paths are resolved against the suite file's folder first. Every refusal
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from sanm_companion.config.paths import resolve_config
@@ -156,7 +156,6 @@ class Suite:
     reference: str
     convergence: tuple[ConvergenceSpec, ...] = ()
     long: LongRunSpec | None = None
-    notes: dict = field(default_factory=dict)
 
     def seed_for(self, scenario_seed: int, seed: int) -> int:
         """The seed a run uses: ``scenario_seed + seed`` (offset mode) or ``seed``."""

@@ -328,3 +328,21 @@ def test_long_job_reports_bounded_weights_and_renders(tmp_path):
     md = (tmp_path / "results.md").read_text()
     assert "## Long run" in md
     assert "| sanm | 1.5 |" in md
+
+
+def test_eval_subcommand_options_parse():
+    from sanm_companion.cli import build_parser
+
+    args = build_parser("eval").parse_args(["eval", "--suite", "quick", "--jobs", "3", "--out", "x", "--long"])
+    assert (args.suite, args.jobs, args.out, args.long) == ("quick", 3, "x", True)
+    assert args._run is eval_cli.run
+
+
+def test_bad_jobs_and_missing_long_table_exit_2(tmp_path, capsys):
+    rc = eval_cli.run(argparse.Namespace(suite="quick", jobs=0, out=str(tmp_path / "o"), long=False,
+                                         no_progress=True))
+    assert rc == 2 and "--jobs" in capsys.readouterr().err
+    rc = eval_cli.run(argparse.Namespace(suite="quick", jobs=1, out=str(tmp_path / "o"), long=True,
+                                         no_progress=True))
+    assert rc == 2 and "[long]" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
