@@ -258,7 +258,6 @@ class JSBSimQuad:
 
         n = self.n_rotors
         self._rotor_nodes = [self._node(f"external_reactions/rotor{i}/magnitude") for i in range(n)]
-        self._rotor_setters = tuple(node.set_double_value for node in self._rotor_nodes)
         self._yaw_node = self._node("external_reactions/yaw/magnitude-lbsft")
         self._fx, self._fy, self._fz = (self._node(f"external_reactions/dist_force/{c}") for c in "xyz")
         self._fmag = self._node("external_reactions/dist_force/magnitude")
@@ -289,13 +288,11 @@ class JSBSimQuad:
         self._moment_prof = dist.moment_frd_Nm
         self._force_live = not self._force_prof.is_zero and not self._force_prof.is_constant_in_time
         self._moment_live = not self._moment_prof.is_zero and not self._moment_prof.is_constant_in_time
-        self._profiles_live = self._force_live or self._moment_live
         self._gusts = dist.gusts
         self._payload_state = [ev.kind == "drop" for ev in dist.payloads]
         events = sorted({ev.time_s for ev in dist.payloads} | {e.start_s for e in dist.motor_efficiency})
         self._event_times = [t for t in events if t > 0.0]
         self._eff = self._efficiencies_at(0.0)
-        self._rotor_static = self._rotor_constants()
         self._force_now = (0.0, 0.0, 0.0)
         self._moment_now = (0.0, 0.0, 0.0)
         self._fmag.set_double_value(1.0)
@@ -369,13 +366,6 @@ class JSBSimQuad:
         self._gust_nodes[1].set_double_value(ge / FT_M)
         self._gust_nodes[2].set_double_value(gd / FT_M)
 
-    def _rotor_constants(self) -> list[tuple]:
-        """Per rotor: ((a, k1, k2) speeding up, (a, k1, k2) slowing down), each followed by
-        (efficiency now, yaw sign, thrust-node setter), for :meth:`step`."""
-        up, down = self._up, self._down
-        return [((up.a, up.k1, up.k2, e, ysi, setter), (down.a, down.k1, down.k2, e, ysi, setter))
-                for e, ysi, setter in zip(self._eff, self._yaw_sign, self._rotor_setters)]
-
     def _set_rotor_forces(self, mean_w2: list[float]) -> None:
         cT = self._cT_lbf
         eff = self._eff
@@ -405,66 +395,61 @@ class JSBSimQuad:
         if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
         u = np.asarray(motor_cmd, dtype=float)
-        n = self.n_rotors
-        if u.shape != (n,):
-            raise ValueError(f"motor_cmd must have shape ({n},), got {u.shape}")
+        if u.shape != (self.n_rotors,):
+            raise ValueError(f"motor_cmd must have shape ({self.n_rotors},), got {u.shape}")
         ul = u.tolist()
         # NaN fails every comparison, so one chained test catches NaN, Inf and range.
-        for x in ul:
-            if not 0.0 <= x <= 1.0:
-                if not np.all(np.isfinite(u)):
-                    raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
-                raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
+        if not all(0.0 <= x <= 1.0 for x in ul):
+            if not np.all(np.isfinite(u)):
+                raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
+            raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
         om = self._omega_max
         wc = [x * om for x in ul]
         self._cmd = wc
-        # Under a held command each rotor speed moves monotonically towards it and never
-        # crosses it, so the lag branch (up/down) is fixed for the whole call (where
-        # w0 == c both branches give w1 = c and mean w^2 = c^2); the per-step arithmetic
-        # is the one of motors.motor_step, in the same order.
+        run = self._fdm.run
+        up, down = self._up, self._down
+        ua, uk1, uk2 = up.a, up.k1, up.k2
+        da, dk1, dk2 = down.a, down.k1, down.k2
         cT = self._cT_lbf
         cM = self._cM_lbfft
-        set_yaw = self._yaw_node.set_double_value
-        run = self._fdm.run
+        ys = self._yaw_sign
+        nodes = self._rotor_nodes
+        yaw_node = self._yaw_node
         dt = self._dt
-        profiles_live = self._profiles_live
-        gusts = bool(self._gusts)
-        events = self._event_times
-        w0 = self._w_end
-        # (c, c^2, 2c, a, k1, k2, efficiency, yaw sign, setter) per rotor
-        rotors = [(c, c * c, 2.0 * c, *(su if w - c < 0.0 else sd))
-                  for c, w, (su, sd) in zip(wc, w0, self._rotor_static)]
-        k = self._k
+        n = self.n_rotors
+        rng = range(n)
         for _ in range(int(n_steps)):
-            if events or profiles_live or gusts:
-                t_next = (k + 1) * dt
-                if events and t_next >= events[0] - 1e-12:
-                    while events and t_next >= events[0] - 1e-12:
-                        events.pop(0)
-                    self._eff = self._efficiencies_at(t_next + 1e-12)
-                    self._rotor_static = self._rotor_constants()
-                    self._apply_payloads(t_next + 1e-12)
-                    rotors = [(c, c * c, 2.0 * c, *(su if w - c < 0.0 else sd))
-                              for c, w, (su, sd) in zip(wc, w0, self._rotor_static)]
-                if profiles_live:
-                    self._apply_profiles(t_next)
-                elif gusts:
-                    self._apply_gusts(t_next)
-            w1 = []
+            t_next = (self._k + 1) * dt
+            if self._event_times and t_next >= self._event_times[0] - 1e-12:
+                while self._event_times and t_next >= self._event_times[0] - 1e-12:
+                    self._event_times.pop(0)
+                self._eff = self._efficiencies_at(t_next + 1e-12)
+                self._apply_payloads(t_next + 1e-12)
+            eff = self._eff
+            w0 = self._w_end
+            w1 = [0.0] * n
             yaw = 0.0
-            for (c, cc, c2, a, k1, k2, e, ysi, setter), w in zip(rotors, w0):
-                d = w - c
-                w1.append(c + d * a)
-                m2 = (cc + c2 * d * k1 + d * d * k2) * e
-                setter(cT * m2)
-                yaw += ysi * m2
-            set_yaw(cM * yaw)
+            for i in rng:
+                c = wc[i]
+                d = w0[i] - c
+                if d < 0.0:
+                    w1[i] = c + d * ua
+                    m2 = c * c + 2.0 * c * d * uk1 + d * d * uk2
+                else:
+                    w1[i] = c + d * da
+                    m2 = c * c + 2.0 * c * d * dk1 + d * d * dk2
+                m2 *= eff[i]
+                nodes[i].set_double_value(cT * m2)
+                yaw += ys[i] * m2
+            yaw_node.set_double_value(cM * yaw)
+            if self._force_live or self._moment_live:
+                self._apply_profiles(t_next)
+            elif self._gusts:
+                self._apply_gusts(t_next)
             run()
-            k += 1
-            self._k = k
+            self._k += 1
             self._w_now = w0
             self._w_end = w1
-            w0 = w1
 
     # ------------------------------------------------------------------ truth
     def truth(self) -> VehicleTruth:
