@@ -3,25 +3,28 @@
     python bench/sim_speed.py                       # figure8_wind, SANM, 3 repeats
     python bench/sim_speed.py --scenario hover_nominal --controller geometric --repeats 5
 
-Prints one line per repeat and a final line with ``realtime_factor`` (the best of the
-repeats: simulated time over the loop's wall time, vehicle setup excluded) and a
-per-stage breakdown of one control period measured on the same vehicle and
-controller. Target: >= 30x on the project's 2-core machine. Not a test: timings
-depend on the machine and its load.
+Prints the load average, one line per repeat and a final line with ``realtime_factor``
+(the best of the repeats: simulated time over the loop's wall time, vehicle setup
+excluded) and a per-stage breakdown of one control period measured on the same vehicle
+and controller (median and mean over the periods, us: the median is the typical cost,
+the mean includes the periods in which another process took the CPU). Target: >= 30x
+on the project's 2-core machine. Not a test: timings depend on the machine and its
+load (compare runs at similar load averages).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 
 import numpy as np
 
 
-def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, float]:
-    """Median-free mean cost of each stage of one control period, us."""
+def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, tuple[float, float]]:
+    """(median, mean) cost of each stage of one control period over ``n`` periods, us."""
     from sanm_companion.core.controller import make_controller
     from sim_bridge.vehicle import JSBSimQuad
 
@@ -31,11 +34,11 @@ def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, float
     ctrl = make_controller(controller, scenario.controller_config, scenario.nominal, scenario.J_known)
     st = ctrl.initial_state()
     n_sub = scenario.physics_steps_per_control
-    out = {"vehicle_step": 0.0, "truth": 0.0, "trajectory": 0.0, "controller": 0.0}
+    out = {k: np.zeros(n) for k in ("vehicle_step", "truth", "trajectory", "controller")}
     try:
         v.start()
         clock = time.perf_counter
-        for _ in range(n):
+        for i in range(n):
             a = clock()
             tr = v.truth()
             meas = tr.as_state()
@@ -46,13 +49,20 @@ def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, float
             d = clock()
             v.step(res.motor_cmd, n_sub)
             e = clock()
-            out["truth"] += b - a
-            out["trajectory"] += c - b
-            out["controller"] += d - c
-            out["vehicle_step"] += e - d
+            out["truth"][i] = b - a
+            out["trajectory"][i] = c - b
+            out["controller"][i] = d - c
+            out["vehicle_step"][i] = e - d
     finally:
         v.close()
-    return {k: 1e6 * x / n for k, x in out.items()}
+    return {k: (1e6 * float(np.median(x)), 1e6 * float(np.mean(x))) for k, x in out.items()}
+
+
+def _load() -> str:
+    try:
+        return "load average %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:  # pragma: no cover - not available on this platform
+        return "load average unknown"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sc = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, physics_rate_hz=1000.0, control_rate_hz=250.0)
+    print(f"{_load()} on {os.cpu_count()} cores")
     best = 0.0
     for i in range(args.repeats):
         r = run_scenario(sc, args.controller, duration_s=args.duration)
@@ -76,9 +87,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{r.realtime_factor:.1f}x real time, rmse_pos_m {r.rmse_pos_m:.4f}")
     stages = stage_breakdown(sc, args.controller)
     period_us = 1e6 / sc.control_rate_hz
-    total = sum(stages.values())
-    print("per control period (us): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
-          + f", sum {total:.1f} of a {period_us:.0f} us period")
+    for j, label in ((0, "median"), (1, "mean")):
+        total = sum(v[j] for v in stages.values())
+        print(f"per control period, {label} (us): " + ", ".join(f"{k} {v[j]:.1f}" for k, v in stages.items())
+              + f", sum {total:.1f} of a {period_us:.0f} us period")
+    print(_load())
     print(f"sim_speed scenario={sc.name} controller={args.controller} physics_hz={sc.physics_rate_hz:g} "
           f"control_hz={sc.control_rate_hz:g} realtime_factor={best:.1f} (target >= 30)")
     return 0
