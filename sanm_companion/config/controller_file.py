@@ -62,7 +62,7 @@ from sanm_companion.config.validate import ConfigError, Table
 
 __all__ = [
     "ControllerConfig", "SanmConfig", "NetworkConfig", "SliceMask", "IntegralConfig",
-    "load_controller_config", "controller_config_from_table", "default_centres",
+    "load_controller_config", "controller_config_from_table", "default_centres", "origin_gain",
 ]
 
 
@@ -147,22 +147,38 @@ class ControllerConfig:
     source: str = "<dict>"
 
     def with_sanm(self, *, neurons: int | None = None, slices: SliceMask | None = None,
-                  **changes) -> "ControllerConfig":
+                  keep_gain: bool = True, **changes) -> "ControllerConfig":
         """A copy with SANM settings changed (ablations, neuron-count sweeps).
 
         ``neurons`` regenerates both networks' centres and widths with
-        :func:`default_centres`; other keyword arguments replace SanmConfig fields.
+        :func:`default_centres`. With ``keep_gain`` (default) the learning rates are
+        rescaled so the networks' effective adaptation gain at zero error stays the same:
+        with ``phi_bar = W . h`` and ``W' = gamma s h``, ``phi_bar' = gamma s |h(0)|^2``,
+        so ``gamma_new = gamma |h_old(0)|^2 / |h_new(0)|^2``. Without it a denser grid
+        multiplies the loop gain (the 3 x 3 grid doubles it). Other keyword arguments
+        replace SanmConfig fields (after the rescaling).
         """
         s = self.sanm
         if neurons is not None:
             c, w = default_centres(neurons)
-            s = replace(s, network_x=replace(s.network_x, centres=c, widths=w),
-                        network_R=replace(s.network_R, centres=c.copy(), widths=w.copy()))
+            nx = replace(s.network_x, centres=c, widths=w)
+            nR = replace(s.network_R, centres=c.copy(), widths=w.copy())
+            if keep_gain:
+                s = replace(s, gamma_x=s.gamma_x * (origin_gain(s.network_x) / origin_gain(nx)),
+                            gamma_R=s.gamma_R * (origin_gain(s.network_R) / origin_gain(nR)))
+            s = replace(s, network_x=nx, network_R=nR)
         if slices is not None:
             s = replace(s, slices=slices)
         if changes:
             s = replace(s, **changes)
         return replace(self, sanm=s)
+
+
+def origin_gain(net: NetworkConfig) -> float:
+    """``|h(0)|^2 = sum_k exp(-|c_k|^2 / b_k^2)``: how strongly the network's output
+    responds to its own weight update at zero error (dimensionless)."""
+    d2 = (net.centres ** 2).sum(1)
+    return float(np.exp(-d2 / net.widths ** 2).sum())
 
 
 def default_centres(neurons: int) -> tuple[np.ndarray, np.ndarray]:

@@ -73,3 +73,22 @@ def test_default_centres_cover_the_unit_square(n):
     assert np.all(np.abs(c) <= 1.0)
     if n > 1:
         assert c.min() == -1.0 and c.max() == 1.0
+
+
+@pytest.mark.parametrize("n", [3, 9, 25])
+def test_neuron_sweep_keeps_the_effective_adaptation_gain(n):
+    """gamma |h(0)|^2 (the rate phi_bar moves per unit of E^T P B at zero error) is the
+    same for every neuron count; checked against the summed squared activations."""
+    import numpy as np
+    from sanm_companion.config.controller_file import origin_gain
+    from sanm_companion.core.sanm import rbf
+    base = load_controller_config("default")
+    swept = base.with_sanm(neurons=n)
+    for net0, net1, g0, g1 in ((base.sanm.network_x, swept.sanm.network_x, base.sanm.gamma_x, swept.sanm.gamma_x),
+                               (base.sanm.network_R, swept.sanm.network_R, base.sanm.gamma_R, swept.sanm.gamma_R)):
+        h0 = rbf(np.zeros(2), net0.centres, net0.widths)
+        h1 = rbf(np.zeros(2), net1.centres, net1.widths)
+        assert origin_gain(net1) == pytest.approx(float(h1 @ h1))
+        np.testing.assert_allclose(g1 * float(h1 @ h1), g0 * float(h0 @ h0), rtol=1e-12)
+    raw = base.with_sanm(neurons=n, keep_gain=False)
+    np.testing.assert_array_equal(raw.sanm.gamma_x, base.sanm.gamma_x)
