@@ -42,6 +42,23 @@ import numpy as np
 
 from sanm_companion.app import flight as fl
 from sanm_companion.app import safety as sf
+from sanm_companion.core.errors import ControlInputError, ControlOutputError
+from sanm_companion.core.so3 import psi_R
+from sanm_companion.mavlink import layout
+from sanm_companion.mavlink.layout import PHASE_CODES
+
+# pymavlink (sanm_companion.mavlink.codec) is imported by FlyDaemon.open(), not here, so
+# that building the command line stays light; the hot path uses this module reference.
+codec = None
+
+
+def _import_codec():
+    global codec
+    if codec is None:
+        from sanm_companion.mavlink import codec as _codec
+
+        codec = _codec
+    return codec
 
 __all__ = ["FlyOptions", "FlyDaemon", "add_arguments", "run", "options_from_args",
            "DEFAULT_CONNECT", "DEFAULT_MISSION"]
@@ -156,6 +173,9 @@ class FlyDaemon:
         self._last_t_us = 0
         self._last_send_wall = -math.inf
         self._pending_sp = None  # (t_us, command) of the newest state, sent after the drain
+        # telemetry of the last controller step, built and sent after that step's setpoint
+        # (off the state -> setpoint path) and before anything else goes out
+        self._pending_tlm = None
         self._stale_reported = False
         self._t_prev_step = None
         self._hold_since = math.nan
@@ -180,6 +200,7 @@ class FlyDaemon:
         from sanm_companion.mavlink.state_source import StateSource
         from sanm_companion.mavlink.tlog_writer import TlogWriter
 
+        _import_codec()
         if self.opt.log_path:
             self.tlog = TlogWriter(self.opt.log_path).open()
         self.link = MavlinkLink(self.opt.connect, source_system=self.opt.source_system,
@@ -215,22 +236,18 @@ class FlyDaemon:
 
     # ------------------------------------------------------------------ output
     def _status(self, text: str, severity: str = "info") -> None:
-        from sanm_companion.mavlink import codec
-
         line = f"[fly {severity}] {text}"
         (self.opt.print_status or (lambda s: print(s, file=sys.stderr, flush=True)))(line)
         if self.link is not None:
             for m in codec.statustext_chunks(self.link.mav, text, severity):
-                self.link.send(m)
+                self._send(m)
 
     def _do(self, actions, now: float) -> None:
-        from sanm_companion.mavlink import codec
-
         for a in actions:
             if isinstance(a, fl.Report):
                 self._status(a.text, a.severity)
             elif isinstance(a, fl.SendCommand):
-                self.link.send(codec.command_long(self.link.mav, self.opt.target_system,
+                self._send(codec.command_long(self.link.mav, self.opt.target_system,
                                                   self.opt.target_component, a.command, a.params,
                                                   a.confirmation))
                 if a.command == fl.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -244,12 +261,20 @@ class FlyDaemon:
             self.counts["superseded"] += 1
         self._pending_sp = (t_us, np.array(u, dtype=float))
 
-    def _send_cmd(self, t_us: int, u, now: float) -> None:
-        from sanm_companion.mavlink.codec import CodecError
+    def _send(self, msg) -> bool:
+        """Send ``msg`` after the pending step telemetry (so the wire order stays step order)."""
+        if self._pending_tlm is not None:
+            self._flush_telemetry()
+        return self.link.send(msg)
 
+    def _send_cmd(self, t_us: int, u, now: float, after_telemetry: bool = True) -> None:
+        """Send a setpoint; ``after_telemetry=False`` only for the newest state's setpoint,
+        which goes out ahead of its own step's telemetry."""
+        if after_telemetry and self._pending_tlm is not None:
+            self._flush_telemetry()
         try:
             self.sink.send(t_us, u)
-        except CodecError as exc:  # never happens with a checked command; counted if it does
+        except codec.CodecError as exc:  # never happens with a checked command; counted if it does
             self.counts["output_refused"] += 1
             self._status(f"setpoint refused: {exc}", "critical")
             return
@@ -304,18 +329,20 @@ class FlyDaemon:
                 batch = self.link.receive() if self.result_code is None else []
             if self._pending_sp is not None:
                 if self.result_code is None and self.machine.output != "none":
-                    self._send_cmd(*self._pending_sp, now)
+                    self._send_cmd(*self._pending_sp, now, after_telemetry=False)
                 self._pending_sp = None
+            if self._pending_tlm is not None:
+                self._flush_telemetry()
             if self.result_code is None:
                 self._periodic(self.clock())
+        if self._pending_tlm is not None:
+            self._flush_telemetry()
         return self.result_code
 
     def _timeout(self, now: float) -> float:
         return max(0.0, min(self._hb_next - now, 0.02))
 
     def _dispatch(self, msg, now: float) -> None:
-        from sanm_companion.mavlink import codec
-
         if msg.get_srcSystem() != self.opt.target_system or msg.get_srcComponent() != self.opt.target_component:
             return
         kind = msg.get_type()
@@ -338,10 +365,8 @@ class FlyDaemon:
                 f"[autopilot] {text}")
 
     def _periodic(self, now: float) -> None:
-        from sanm_companion.mavlink import codec
-
         if now >= self._hb_next:
-            self.link.send(codec.companion_heartbeat(self.link.mav))
+            self._send(codec.companion_heartbeat(self.link.mav))
             self._hb_next = now + 1.0
         m = self.machine
         self._do(m.poll(now), now)
@@ -430,9 +455,8 @@ class FlyDaemon:
             self._ground_ned_m = below
 
     def _control(self, state, t_us: int, now: float) -> None:
-        from sanm_companion.core.errors import ControlInputError, ControlOutputError
-        from sanm_companion.mavlink.layout import PHASE_CODES
-
+        if self._pending_tlm is not None:  # a second state in one drain: the first one's telemetry first
+            self._flush_telemetry()
         if self.reference is None:
             self._start_mission(state)
         t_rel = state.t_s - self._t0_s
@@ -469,12 +493,10 @@ class FlyDaemon:
         self._last_cmd = np.asarray(out.motor_cmd, dtype=float)
         self._last_t_us = t_us
         self._queue(t_us, self._last_cmd)
-        self._telemetry(state, ref, out, est, sub, PHASE_CODES)
+        self._pending_tlm = (state, ref, out, est, sub, self.controller_name, self._stale_reported)
         self._after_step(state, sub, t_rel, out, now)
 
     def _fall_back(self, reason: str, state, ref):
-        from sanm_companion.core.errors import ControlInputError, ControlOutputError
-
         self.counts["fallbacks"] += 1
         self.fallback_reason = reason
         self._status(f"controller fault ({reason}): switching to geometric baseline", "critical")
@@ -489,14 +511,15 @@ class FlyDaemon:
             return cst, None, None
         return cst, out, self.ctrl.estimates(cst)
 
-    def _telemetry(self, state, ref, out, est, sub: str, PHASE_CODES) -> None:
-        from sanm_companion.core.so3 import psi_R
-        from sanm_companion.mavlink import codec, layout
+    def _flush_telemetry(self) -> None:
+        args, self._pending_tlm = self._pending_tlm, None
+        self._telemetry(*args)
 
+    def _telemetry(self, state, ref, out, est, sub: str, controller_name: str, stale: bool) -> None:
         dt = math.nan if self._t_prev_step is None else state.t_s - self._t_prev_step
         self._t_prev_step = state.t_s
         phase_code = PHASE_CODES.get(sub, PHASE_CODES["land"] if sub == "hold" else PHASE_CODES["trajectory"])
-        if self._stale_reported:
+        if stale:
             phase_code = PHASE_CODES["fallback"]
         values = {
             "t_s": state.t_s, "x_d_ned_m": ref.x_ned_m, "v_d_ned_m_s": ref.v_ned_m_s,
@@ -507,7 +530,7 @@ class FlyDaemon:
             "F_d_ned_N": out.F_d_ned_N, "M_d_frd_Nm": out.M_d_frd_Nm, "f_d_N": out.f_d_N,
             "f_achieved_N": out.f_achieved_N, "M_achieved_frd_Nm": out.M_achieved_frd_Nm,
             "saturated": 1.0 if out.saturated else 0.0,
-            "controller": float(layout.CONTROLLER_CODES[self.controller_name]),
+            "controller": float(layout.CONTROLLER_CODES[controller_name]),
             "phase": float(phase_code), "dt_s": dt, "psi_R": psi_R(state.R, out.R_c),
         }
         if len(out.motor_cmd) == 4:
