@@ -61,6 +61,7 @@ SEVERITY = {
     "info": mavlink.MAV_SEVERITY_INFO, "debug": mavlink.MAV_SEVERITY_DEBUG,
 }
 _NAN21 = [math.nan] * 21
+_isfinite = math.isfinite
 
 
 class CodecError(ValueError):
@@ -83,23 +84,27 @@ def odometry_to_state(msg) -> VehicleState:
     """
     if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED:
         raise CodecError(f"ODOMETRY frame_id {msg.frame_id} is not MAV_FRAME_LOCAL_NED (1)")
+    # plain floats first: the finiteness check on scalars costs far less than numpy's on
+    # small arrays, and the arrays below hold exactly these values
+    x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
+    p, qr, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
     q = np.asarray(msg.q, dtype=float)
-    vals = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz,
-                     msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-    if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(q))):
+    if not (_isfinite(x) and _isfinite(y) and _isfinite(z) and _isfinite(vx) and _isfinite(vy)
+            and _isfinite(vz) and _isfinite(p) and _isfinite(qr) and _isfinite(r)
+            and all(map(_isfinite, q.tolist()))):
         raise CodecError("ODOMETRY has a non-finite field")
     n = float(np.sqrt(q @ q))
     if abs(n - 1.0) > 0.01:
         raise CodecError(f"ODOMETRY quaternion norm {n:.4f} is not 1")
     R = quat_to_R(q)
-    v = vals[3:6]
+    v = np.array((vx, vy, vz), dtype=float)
     if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
         v = R @ v
     elif msg.child_frame_id != mavlink.MAV_FRAME_LOCAL_NED:
         raise CodecError(f"ODOMETRY child_frame_id {msg.child_frame_id} is neither BODY_FRD (12) "
                          "nor LOCAL_NED (1)")
-    return VehicleState(t_s=msg.time_usec * 1e-6, x_ned_m=vals[0:3].copy(), v_ned_m_s=np.array(v),
-                        R=R, Omega_frd_rad_s=vals[6:9].copy())
+    return VehicleState(t_s=msg.time_usec * 1e-6, x_ned_m=np.array((x, y, z), dtype=float), v_ned_m_s=v,
+                        R=R, Omega_frd_rad_s=np.array((p, qr, r), dtype=float))
 
 
 def state_to_odometry(mav, state: VehicleState, *, velocity_frame: str = "body"):
@@ -197,10 +202,10 @@ def actuator_setpoint(mav, t_state_us: int, motor_cmd: Sequence[float], target_s
     Raises:
         CodecError: a non-finite command (a NaN never reaches a motor) or more than 8.
     """
-    u = [float(c) for c in np.asarray(motor_cmd, dtype=float).reshape(-1)]
+    u = np.asarray(motor_cmd, dtype=float).reshape(-1).tolist()
     if len(u) > 8:
         raise CodecError(f"{len(u)} motor commands do not fit SET_ACTUATOR_CONTROL_TARGET (8)")
-    if not all(math.isfinite(c) for c in u):
+    if not all(map(_isfinite, u)):
         raise CodecError(f"refusing to send a non-finite motor command {u}")
     u = [min(1.0, max(0.0, c)) for c in u] + [0.0] * (8 - len(u))
     return mav.set_actuator_control_target_encode(int(t_state_us), 0, target_system, target_component, u)

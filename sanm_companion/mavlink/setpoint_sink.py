@@ -29,6 +29,8 @@ The sink is the last gate before the wire: a non-finite command is refused here
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sanm_companion.mavlink import codec
@@ -75,12 +77,13 @@ class ActuatorSetpointSink:
         if u.size != self.n_motors:
             self.n_refused += 1
             raise codec.CodecError(f"expected {self.n_motors} motor commands, got {u.size}")
-        if not np.all(np.isfinite(u)):
+        vals = u.tolist()  # plain floats: the checks below cost less than numpy's on (n,)
+        if not all(map(math.isfinite, vals)):
             self.n_refused += 1
-            raise codec.CodecError(f"refusing to send a non-finite motor command {u.tolist()}")
-        if np.any(u < 0.0) or np.any(u > 1.0):
+            raise codec.CodecError(f"refusing to send a non-finite motor command {vals}")
+        if min(vals) < 0.0 or max(vals) > 1.0:
             self.n_clamped += 1
-        msg = codec.actuator_setpoint(self.link.mav, t_state_us, u, self.target_system,
+        msg = codec.actuator_setpoint(self.link.mav, t_state_us, vals, self.target_system,
                                       self.target_component)
         ok = self.link.send(msg)
         self.n_sent += int(ok)
