@@ -21,6 +21,7 @@ stays); finite values outside the range are clamped and counted. Pure numpy.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,8 +90,11 @@ class ActuatorMapper:
             return MappedSetpoint(False, None, 0, f"only {c.size} controls")
         if self.mapping == "motors":
             used = c[:self.n]
-            if not np.all(np.isfinite(used)):
+            vals = used.tolist()  # plain floats: these checks cost less than numpy's on (n,)
+            if not all(map(math.isfinite, vals)):
                 return MappedSetpoint(False, None, 0, "non-finite motor command")
+            if min(vals) >= 0.0 and max(vals) <= 1.0:  # the usual case: nothing to clamp
+                return MappedSetpoint(True, used.copy(), 0)
             out = np.clip(used, 0.0, 1.0)
             return MappedSetpoint(True, out, int(np.count_nonzero(out != used)))
         used = c[:4]

@@ -82,8 +82,10 @@ class Observation:
     @property
     def finite(self) -> bool:
         """True if every state value is finite."""
-        return bool(np.all(np.isfinite(self.x_ned_m)) and np.all(np.isfinite(self.v_ned_m_s))
-                    and np.all(np.isfinite(self.R)))
+        # on plain floats: numpy's isfinite/all on three tiny arrays costs more than this
+        isf = math.isfinite
+        return (all(map(isf, np.ravel(self.x_ned_m).tolist())) and all(map(isf, np.ravel(self.v_ned_m_s).tolist()))
+                and all(map(isf, np.ravel(self.R).tolist())))
 
     @property
     def yaw_rad(self) -> float:

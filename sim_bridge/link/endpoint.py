@@ -204,9 +204,10 @@ class UdpEndpoint:
         """Pack and send one message to every destination; False if there is none or all failed."""
         if self.sock is None:
             return False
-        if self._dest_cache_t is None or time.monotonic() - self._dest_cache_t > 0.1:
-            self._dest_cache = self.destinations()
-            self._dest_cache_t = time.monotonic()
+        now = time.monotonic()
+        if self._dest_cache_t is None or now - self._dest_cache_t > 0.1:
+            self._dest_cache = self.destinations(now)
+            self._dest_cache_t = now
         if not self._dest_cache:
             return False
         buf = msg.pack(self.mav)
