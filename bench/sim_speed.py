@@ -24,7 +24,11 @@ import numpy as np
 
 
 def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, tuple[float, float]]:
-    """(median, mean) cost of each stage of one control period over ``n`` periods, us."""
+    """(median, mean) cost of each stage of one control period over ``n`` periods, us.
+
+    The stages of ``run_scenario`` without a log: ``vehicle.state()``, trajectory sample,
+    controller step, ``vehicle.step(u, n_sub)``.
+    """
     from sanm_companion.core.controller import make_controller
     from sim_bridge.vehicle import JSBSimQuad
 
@@ -34,14 +38,13 @@ def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, tuple
     ctrl = make_controller(controller, scenario.controller_config, scenario.nominal, scenario.J_known)
     st = ctrl.initial_state()
     n_sub = scenario.physics_steps_per_control
-    out = {k: np.zeros(n) for k in ("vehicle_step", "truth", "trajectory", "controller")}
+    out = {k: np.zeros(n) for k in ("vehicle_step", "state", "trajectory", "controller")}
     try:
         v.start()
         clock = time.perf_counter
         for i in range(n):
             a = clock()
-            tr = v.truth()
-            meas = tr.as_state()
+            meas = v.state()
             b = clock()
             ref = scenario.trajectory.sample(meas.t_s)
             c = clock()
@@ -49,7 +52,7 @@ def stage_breakdown(scenario, controller: str, n: int = 1000) -> dict[str, tuple
             d = clock()
             v.step(res.motor_cmd, n_sub)
             e = clock()
-            out["truth"][i] = b - a
+            out["state"][i] = b - a
             out["trajectory"][i] = c - b
             out["controller"][i] = d - c
             out["vehicle_step"][i] = e - d

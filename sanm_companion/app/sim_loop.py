@@ -4,7 +4,9 @@
 
 * the vehicle integrates at ``physics_rate_hz``; the controller runs every
   ``physics_rate_hz / control_rate_hz`` physics steps on the TRUE state
-  (``VehicleTruth.as_state()``), so dt is measured from the vehicle's timestamps;
+  (``JSBSimQuad.state()``: the numbers of ``truth().as_state()``; the full ``truth()``
+  is read only when logging, and once at the end), so dt is measured from the
+  vehicle's timestamps;
 * each command reaches the rotors ``actuator_delay_s`` later (rounded to whole physics
   steps), on top of the vehicle's own input latency; until the first delayed command
   arrives the rotors get the first command;
@@ -172,6 +174,7 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
     k = 0
     i_phys = 0
     truth = None
+    final_truth = None
     try:
         vehicle.start()
         if log is not None:
@@ -180,8 +183,11 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
         current = None
         wall0 = time.perf_counter()
         while k < n_ctrl:
-            truth = vehicle.truth()
-            meas = truth.as_state()
+            if log is not None:
+                truth = vehicle.truth()
+                meas = truth.as_state()
+            else:
+                meas = vehicle.state()
             ref = traj.sample(meas.t_s)
             try:  # the controller refuses a non-finite state (and dt <= 0)
                 st, out = ctrl.step(st, meas, ref)
@@ -221,7 +227,8 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
                 vehicle.step(current, n)
                 i_phys += n
         wall = time.perf_counter() - wall0
-        final_truth = truth
+        # the vehicle is not stepped after the last control sample: this is its truth then
+        final_truth = vehicle.truth()
     finally:
         vehicle.close()
         if log is not None:

@@ -9,6 +9,7 @@ Usage::
                     initial_position_ned_m=(0, 0, -2)) as quad:   # context manager calls start()
         quad.step(np.full(4, quad.hover_cmd), n_steps=4)         # hold commands for 4 ms
         truth = quad.truth()                                      # VehicleTruth, SI NED/FRD
+        meas = quad.state()                                       # VehicleState (cheaper, same numbers)
 
 Timing (see ``docs/vehicle.md``): a command passed to :meth:`JSBSimQuad.step` when the
 vehicle is at time ``t`` drives the motors from ``t + dt`` on (JSBSim integrates the
@@ -28,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
+from sanm_companion.core.types import VehicleState
 from sim_bridge.vehicle.disturbances import TURBULENCE_MODELS, DisturbanceSpec
 from sim_bridge.vehicle.motors import lag_coefficients
 from sim_bridge.vehicle.truth import VehicleTruth
@@ -40,6 +42,20 @@ __all__ = ["JSBSimQuad"]
 _IN_M = 0.0254
 _NM_PER_LBFFT = LBF_N * FT_M
 _SLUGFT2_KGM2 = SLUG_KG * FT_M * FT_M
+
+
+def _euler_to_R_rows(phi: float, theta: float, psi: float) -> tuple:
+    """R = Rz(psi) Ry(theta) Rx(phi) (body FRD -> NED) from Euler angles (rad), row-major, 9 floats.
+
+    From JSBSim's attitude angles: cheaper than ``get_Tl2b()`` and exact away from
+    theta = +-90 deg, where the angles lose about 1e-8 rad.
+    """
+    cph, sph = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    cps, sps = math.cos(psi), math.sin(psi)
+    return (cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps,
+            cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps,
+            -sth, sph * cth, cph * cth)
 
 
 class JSBSimQuad:
@@ -279,6 +295,8 @@ class JSBSimQuad:
             "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
         )]
         self._truth_getters = tuple(node.get_double_value for node in self._truth_nodes)
+        # state(): position, velocity, body rates (the first 10 truth nodes) and the Euler angles
+        self._state_getters = self._truth_getters[:10] + self._truth_getters[21:24]
         self._contacts_frd_m = (np.array(p.ground.positions_frd_m, dtype=float)
                                 if p.ground is not None else np.zeros((0, 3)))
         self._contacts_tuples = tuple(tuple(float(c) for c in row) for row in self._contacts_frd_m)
@@ -452,6 +470,30 @@ class JSBSimQuad:
             self._w_end = w1
 
     # ------------------------------------------------------------------ truth
+    def state(self) -> VehicleState:
+        """The true rigid-body state now: the same numbers as ``truth().as_state()``, cheaper.
+
+        Returns:
+            :class:`VehicleState` with ``t_s`` (vehicle time, s), ``x_ned_m`` (CG position,
+            NED, m, (3,)), ``v_ned_m_s`` (NED, m/s, (3,)), ``R`` (body FRD -> NED, (3, 3)) and
+            ``Omega_frd_rad_s`` (FRD, rad/s, (3,)); fresh arrays, owned by the caller.
+
+        Raises:
+            RuntimeError: not started.
+        """
+        if self._fdm is None:
+            raise RuntimeError("JSBSimQuad.state before start()")
+        (lat, lon, r_ft, h_ft, vn, ve, vd, p, q, r, phi, theta, psi) = [
+            get() for get in self._state_getters]
+        r_m = r_ft * FT_M
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _euler_to_R_rows(phi, theta, psi)
+        x0n, x0e = self._x0_ne
+        flat = np.array([x0n + lat * r_m, x0e + lon * r_m * math.cos(lat), -h_ft * FT_M,
+                         vn * FT_M, ve * FT_M, vd * FT_M, p, q, r])
+        return VehicleState(t_s=self._k * self._dt, x_ned_m=flat[0:3], v_ned_m_s=flat[3:6],
+                            R=np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]]),
+                            Omega_frd_rad_s=flat[6:9])
+
     def truth(self) -> VehicleTruth:
         """The true state now (see :class:`VehicleTruth`), SI NED/FRD."""
         if self._fdm is None:
@@ -459,15 +501,8 @@ class JSBSimQuad:
         (lat, lon, r_ft, h_ft, vn, ve, vd, p, q, r, fbx, fby, fbz, m_sl, ixx, iyy, izz, g_ft,
          wn, we, wd, phi, theta, psi) = [get() for get in self._truth_getters]
         r_m = r_ft * FT_M
-        # R = Rz(psi) Ry(theta) Rx(phi) (body FRD -> NED) and its quaternion, from JSBSim's
-        # Euler angles (cheaper than get_Tl2b(); exact away from theta = +-90 deg, where the
-        # angles lose about 1e-8 rad).
-        cph, sph = math.cos(phi), math.sin(phi)
-        cth, sth = math.cos(theta), math.sin(theta)
-        cps, sps = math.cos(psi), math.sin(psi)
-        r00, r01, r02 = cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps
-        r10, r11, r12 = cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps
-        r20, r21, r22 = -sth, sph * cth, cph * cth
+        # R and its quaternion from JSBSim's Euler angles (see _euler_to_R_rows).
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _euler_to_R_rows(phi, theta, psi)
         R = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
         c1, s1 = math.cos(0.5 * phi), math.sin(0.5 * phi)
         c2, s2 = math.cos(0.5 * theta), math.sin(0.5 * theta)

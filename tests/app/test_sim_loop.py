@@ -97,6 +97,9 @@ class _RecordingVehicle:
         state = VehicleState(t, self.x0.copy(), np.zeros(3), np.eye(3), np.zeros(3))
         return _Truth(state)
 
+    def state(self):
+        return self.truth().as_state()
+
     def close(self):
         pass
 
