@@ -209,6 +209,7 @@ class JSBSimQuad:
     def close(self) -> None:
         """Release JSBSim and remove the temporary folder (idempotent)."""
         self._fdm = None
+        self._step4_constants = None   # holds fdm.run
         if self._tmpdir is not None:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
             self._tmpdir = None
@@ -274,6 +275,7 @@ class JSBSimQuad:
 
         n = self.n_rotors
         self._rotor_nodes = [self._node(f"external_reactions/rotor{i}/magnitude") for i in range(n)]
+        self._rotor_setters = tuple(node.set_double_value for node in self._rotor_nodes)
         self._yaw_node = self._node("external_reactions/yaw/magnitude-lbsft")
         self._fx, self._fy, self._fz = (self._node(f"external_reactions/dist_force/{c}") for c in "xyz")
         self._fmag = self._node("external_reactions/dist_force/magnitude")
@@ -307,6 +309,7 @@ class JSBSimQuad:
         self._force_live = not self._force_prof.is_zero and not self._force_prof.is_constant_in_time
         self._moment_live = not self._moment_prof.is_zero and not self._moment_prof.is_constant_in_time
         self._gusts = dist.gusts
+        self._live_inputs = self._force_live or self._moment_live or bool(self._gusts)
         self._payload_state = [ev.kind == "drop" for ev in dist.payloads]
         events = sorted({ev.time_s for ev in dist.payloads} | {e.start_s for e in dist.motor_efficiency})
         self._event_times = [t for t in events if t > 0.0]
@@ -328,6 +331,11 @@ class JSBSimQuad:
         self._cmd = [om] * n         # command driving the committed step
         self._set_rotor_forces([om * om] * n)
         self._k = 0
+        if n == 4:
+            up, down = self._up, self._down
+            self._step4_constants = (fdm.run, up.a, up.k1, up.k2, down.a, down.k1, down.k2,
+                                     self._cT_lbf, self._cM_lbfft, *self._yaw_sign,
+                                     *self._rotor_setters, self._yaw_node.set_double_value, self._dt)
         if not fdm.run_ic():
             raise RuntimeError("JSBSim run_ic failed")
         # The IC carries no vertical wind: it acts from the first step on.
@@ -417,13 +425,27 @@ class JSBSimQuad:
             raise ValueError(f"motor_cmd must have shape ({self.n_rotors},), got {u.shape}")
         ul = u.tolist()
         # NaN fails every comparison, so one chained test catches NaN, Inf and range.
-        if not all(0.0 <= x <= 1.0 for x in ul):
-            if not np.all(np.isfinite(u)):
-                raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
-            raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
+        for x in ul:
+            if not 0.0 <= x <= 1.0:
+                if not np.all(np.isfinite(u)):
+                    raise ValueError(f"motor_cmd contains NaN or Inf: {ul}")
+                raise ValueError(f"motor_cmd outside [0, 1]: {ul}")
         om = self._omega_max
         wc = [x * om for x in ul]
         self._cmd = wc
+        if self.n_rotors == 4:
+            self._step4(wc, int(n_steps))
+        else:
+            self._step_any(wc, int(n_steps))
+
+    def _step_any(self, wc: list[float], n_steps: int) -> None:
+        """The physics steps of :meth:`step` for any rotor count.
+
+        ``wc``: commanded rotor speeds, rad/s, (n_rotors,). Per rotor and step: the exact
+        lag solution of :mod:`~sim_bridge.vehicle.motors` (end speed, mean speed^2), thrust
+        ``c_T eff mean(omega^2)`` and its reaction moment; then one JSBSim step.
+        """
+        n = self.n_rotors
         run = self._fdm.run
         up, down = self._up, self._down
         ua, uk1, uk2 = up.a, up.k1, up.k2
@@ -434,15 +456,10 @@ class JSBSimQuad:
         nodes = self._rotor_nodes
         yaw_node = self._yaw_node
         dt = self._dt
-        n = self.n_rotors
         rng = range(n)
-        for _ in range(int(n_steps)):
+        for _ in range(n_steps):
             t_next = (self._k + 1) * dt
-            if self._event_times and t_next >= self._event_times[0] - 1e-12:
-                while self._event_times and t_next >= self._event_times[0] - 1e-12:
-                    self._event_times.pop(0)
-                self._eff = self._efficiencies_at(t_next + 1e-12)
-                self._apply_payloads(t_next + 1e-12)
+            self._before_step(t_next)
             eff = self._eff
             w0 = self._w_end
             w1 = [0.0] * n
@@ -460,14 +477,86 @@ class JSBSimQuad:
                 nodes[i].set_double_value(cT * m2)
                 yaw += ys[i] * m2
             yaw_node.set_double_value(cM * yaw)
-            if self._force_live or self._moment_live:
-                self._apply_profiles(t_next)
-            elif self._gusts:
-                self._apply_gusts(t_next)
             run()
             self._k += 1
             self._w_now = w0
             self._w_end = w1
+
+    def _before_step(self, t_next: float) -> None:
+        """Events (payload, motor efficiency) and profile/gust inputs for the step ending at ``t_next``."""
+        if self._event_times and t_next >= self._event_times[0] - 1e-12:
+            while self._event_times and t_next >= self._event_times[0] - 1e-12:
+                self._event_times.pop(0)
+            self._eff = self._efficiencies_at(t_next + 1e-12)
+            self._apply_payloads(t_next + 1e-12)
+        if self._force_live or self._moment_live:
+            self._apply_profiles(t_next)
+        elif self._gusts:
+            self._apply_gusts(t_next)
+
+    def _step4(self, wc: list[float], n_steps: int) -> None:
+        """:meth:`_step_any` for four rotors, unrolled: the same operations in the same order.
+
+        ``wc``: commanded rotor speeds, rad/s, (4,). Every control period runs this, so the
+        per-rotor work is done on local variables with the constants unpacked once
+        (``_step4_constants``, built by :meth:`start`).
+        """
+        (run, ua, uk1, uk2, da, dk1, dk2, cT, cM, y0, y1, y2, y3, s0, s1, s2, s3, set_yaw,
+         dt) = self._step4_constants
+        c0, c1, c2, c3 = wc
+        q0, q1, q2, q3 = c0 * c0, c1 * c1, c2 * c2, c3 * c3          # c^2
+        t0, t1, t2, t3 = 2.0 * c0, 2.0 * c1, 2.0 * c2, 2.0 * c3      # 2 c
+        busy = self._live_inputs or bool(self._event_times)
+        k = self._k
+        w_prev = self._w_now
+        w0 = self._w_end
+        e0, e1, e2, e3 = self._eff
+        a0, a1, a2, a3 = w0
+        try:
+            for _ in range(n_steps):
+                if busy:
+                    self._before_step((k + 1) * dt)
+                    e0, e1, e2, e3 = self._eff
+                d = a0 - c0
+                if d < 0.0:
+                    a0 = c0 + d * ua
+                    m0 = (q0 + t0 * d * uk1 + d * d * uk2) * e0
+                else:
+                    a0 = c0 + d * da
+                    m0 = (q0 + t0 * d * dk1 + d * d * dk2) * e0
+                d = a1 - c1
+                if d < 0.0:
+                    a1 = c1 + d * ua
+                    m1 = (q1 + t1 * d * uk1 + d * d * uk2) * e1
+                else:
+                    a1 = c1 + d * da
+                    m1 = (q1 + t1 * d * dk1 + d * d * dk2) * e1
+                d = a2 - c2
+                if d < 0.0:
+                    a2 = c2 + d * ua
+                    m2 = (q2 + t2 * d * uk1 + d * d * uk2) * e2
+                else:
+                    a2 = c2 + d * da
+                    m2 = (q2 + t2 * d * dk1 + d * d * dk2) * e2
+                d = a3 - c3
+                if d < 0.0:
+                    a3 = c3 + d * ua
+                    m3 = (q3 + t3 * d * uk1 + d * d * uk2) * e3
+                else:
+                    a3 = c3 + d * da
+                    m3 = (q3 + t3 * d * dk1 + d * d * dk2) * e3
+                s0(cT * m0)
+                s1(cT * m1)
+                s2(cT * m2)
+                s3(cT * m3)
+                set_yaw(cM * (((0.0 + y0 * m0) + y1 * m1) + y2 * m2 + y3 * m3))
+                run()
+                k += 1
+                w_prev, w0 = w0, [a0, a1, a2, a3]
+        finally:  # the state after the steps actually run
+            self._k = k
+            self._w_now = w_prev
+            self._w_end = w0
 
     # ------------------------------------------------------------------ truth
     def state(self) -> VehicleState:
