@@ -196,15 +196,6 @@ def heading_from_yaw(psi_rad: float, psi_dot_rad_s: float, psi_ddot_rad_s2: floa
     return b1d, psi_dot_rad_s * perp, psi_ddot_rad_s2 * perp - psi_dot_rad_s ** 2 * b1d
 
 
-def _heading_lists(psi: float, psi_d: float, psi_dd: float) -> Tuple[list, list, list]:
-    """:func:`heading_from_yaw` as three lists of 3 floats (the same operations, scalar)."""
-    c, s = math.cos(psi), math.sin(psi)
-    ms = -s
-    pd2 = psi_d ** 2
-    return ([c, s, 0.0], [psi_d * ms, psi_d * c, psi_d * 0.0],
-            [psi_dd * ms - pd2 * c, psi_dd * c - pd2 * s, psi_dd * 0.0 - pd2 * 0.0])
-
-
 def _vec3(name: str, value) -> np.ndarray:
     a = np.array(value, dtype=float).reshape(-1)
     if a.shape != (3,):
@@ -248,11 +239,16 @@ def _make_sample(t_s: float, x, v, a, j, s, psi: float, psi_d: float, psi_dd: fl
 def _sample_from_lists(t_s: float, x, v, a, j, s, psi: float, psi_d: float, psi_dd: float
                        ) -> TrajectorySample:
     """A :class:`TrajectorySample` from five 3-element float lists (NED) and the yaw terms."""
-    b1d, b1d_dot, b1d_ddot = _heading_lists(psi, psi_d, psi_dd)
+    # b1d and its derivatives: heading_from_yaw, the same operations on floats
+    c, sn = math.cos(psi), math.sin(psi)
+    ms = -sn
+    pd2 = psi_d ** 2
     arr = np.array
     return TrajectorySample(t_s=t_s, x_ned_m=arr(x), v_ned_m_s=arr(v), a_ned_m_s2=arr(a),
-                            j_ned_m_s3=arr(j), s_ned_m_s4=arr(s), b1d=arr(b1d),
-                            b1d_dot=arr(b1d_dot), b1d_ddot=arr(b1d_ddot))
+                            j_ned_m_s3=arr(j), s_ned_m_s4=arr(s), b1d=arr([c, sn, 0.0]),
+                            b1d_dot=arr([psi_d * ms, psi_d * c, psi_d * 0.0]),
+                            b1d_ddot=arr([psi_dd * ms - pd2 * c, psi_dd * c - pd2 * sn,
+                                          psi_dd * 0.0 - pd2 * 0.0]))
 
 
 # --------------------------------------------------------------------------- hover
@@ -367,23 +363,25 @@ def _chain(p, w) -> Tuple[list, list, list, list, list]:
     time); ``w``: five floats. Returns five lists of 3 floats (m, m/s, ..., m/s^4), the
     Faa di Bruno sums of the module docstring evaluated component by component.
     """
-    p0, p1, p2, p3, p4 = p
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = p
     _, w1, w2, w3, w4 = w
     w1_2, w1_3, w1_4 = w1 ** 2, w1 ** 3, w1 ** 4
     k4 = 3.0 * w2 ** 2 + 4.0 * w1 * w3
-    v, a, j, s = [], [], [], []
-    for i in (0, 1, 2):
-        q1, q2, q3 = p1[i], p2[i], p3[i]
-        v.append(q1 * w1)
-        a.append(q2 * w1_2 + q1 * w2)
-        j.append(q3 * w1_3 + 3.0 * q2 * w1 * w2 + q1 * w3)
-        s.append(p4[i] * w1_4 + 6.0 * q3 * w1_2 * w2 + q2 * k4 + q1 * w4)
-    return list(p0), v, a, j, s
+    return ([x0, y0, z0],
+            [x1 * w1, y1 * w1, z1 * w1],
+            [x2 * w1_2 + x1 * w2, y2 * w1_2 + y1 * w2, z2 * w1_2 + z1 * w2],
+            [x3 * w1_3 + 3.0 * x2 * w1 * w2 + x1 * w3,
+             y3 * w1_3 + 3.0 * y2 * w1 * w2 + y1 * w3,
+             z3 * w1_3 + 3.0 * z2 * w1 * w2 + z1 * w3],
+            [x4 * w1_4 + 6.0 * x3 * w1_2 * w2 + x2 * k4 + x1 * w4,
+             y4 * w1_4 + 6.0 * y3 * w1_2 * w2 + y2 * k4 + y1 * w4,
+             z4 * w1_4 + 6.0 * z3 * w1_2 * w2 + z2 * k4 + z1 * w4])
 
 
-def _path_yaw(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> Tuple[float, float, float]:
+def _path_yaw(p1, p2, p3) -> Tuple[float, float, float]:
     """Yaw of the horizontal tangent p1 and its 1st/2nd derivatives in pattern time.
 
+    ``p1, p2, p3``: 1st-3rd pattern-time derivatives of the position (NED, 3 numbers each).
     psi = atan2(v, u) with (u, v) = p1[:2]; psi_theta = (u v' - v u')/(u^2 + v^2) and its
     derivative by the quotient rule. Requires a tangent that is never zero (true for the
     circle and the figure-8).
