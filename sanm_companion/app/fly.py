@@ -42,6 +42,7 @@ import numpy as np
 
 from sanm_companion.app import flight as fl
 from sanm_companion.app import safety as sf
+from sanm_companion.core.controller import step_estimates
 from sanm_companion.core.errors import ControlInputError, ControlOutputError
 from sanm_companion.core.so3 import psi_R
 from sanm_companion.mavlink import layout
@@ -186,6 +187,7 @@ class FlyDaemon:
         self._last_hb_wall = math.nan
         self._stream_n0 = 0
         self._start_wall = math.nan
+        self._last_est = None
         self.counts = {"steps": 0, "skipped_input": 0, "resent": 0, "fallbacks": 0,
                        "output_refused": 0, "superseded": 0}
         self.track = _Track()
@@ -467,7 +469,7 @@ class FlyDaemon:
         ref = self.reference.sample(max(0.0, t_rel))
         try:
             cst, out = self.ctrl.step(self.cst, state, ref)
-            est = self.ctrl.estimates(cst)
+            est = step_estimates(cst, out)
             fault = None
             if self.controller_name != "geometric":
                 fault = sf.output_fault(out, est, self.mission.nominal.mass_kg,
@@ -489,6 +491,7 @@ class FlyDaemon:
                 self._queue(t_us, self._output_cmd())
                 return
         self.cst = cst
+        self._last_est = est
         self.counts["steps"] += 1
         self._last_cmd = np.asarray(out.motor_cmd, dtype=float)
         self._last_t_us = t_us
@@ -509,7 +512,7 @@ class FlyDaemon:
             self._status(f"geometric baseline refused this state: {exc}", "critical")
             self.cst = cst
             return cst, None, None
-        return cst, out, self.ctrl.estimates(cst)
+        return cst, out, step_estimates(cst, out)
 
     def _flush_telemetry(self) -> None:
         args, self._pending_tlm = self._pending_tlm, None
@@ -598,12 +601,9 @@ class FlyDaemon:
             else:
                 mt = self.track.metrics(phase)
             out["phases"][phase] = mt.as_dict()
-        if self.controller_name != "geometric" or self.cst is not None:
-            try:
-                out["estimates"] = {k: np.atleast_1d(np.asarray(v, float)).tolist()
-                                    for k, v in self.ctrl.estimates(self.cst).items()}
-            except Exception:  # estimates are informative only
-                pass
+        if self._last_est is not None:   # the estimates acting in the last step flown
+            out["estimates"] = {k: np.atleast_1d(np.asarray(v, float)).tolist()
+                                for k, v in self._last_est.items()}
         return _json_safe(out)
 
 

@@ -127,6 +127,15 @@ def heartbeat_lost(now_s: float, last_heartbeat_s: float, cfg: SafetyConfig) -> 
     return now_s - last_heartbeat_s > cfg.heartbeat_timeout_s
 
 
+def _floats(v) -> list:
+    """A scalar, sequence or array as a flat list of floats."""
+    if isinstance(v, np.ndarray):
+        return v.ravel().tolist()
+    if isinstance(v, (list, tuple)):
+        return [float(x) for x in v]
+    return [float(v)]
+
+
 def output_fault(out, estimates: Mapping[str, np.ndarray], nominal_mass_kg: float,
                  nominal_inertia_kg_m2, bounds: EstimateBounds) -> Optional[str]:
     """Why a controller step must not be flown, or ``None`` if it may.
@@ -142,31 +151,32 @@ def output_fault(out, estimates: Mapping[str, np.ndarray], nominal_mass_kg: floa
     Returns:
         A short reason (fits a STATUSTEXT) naming the first offending quantity.
     """
+    # plain floats: this runs every control step, where numpy's per-call cost dominates
     for name in ("motor_cmd", "F_d_ned_N", "M_d_frd_Nm", "f_d_N", "M_achieved_frd_Nm", "f_achieved_N"):
         v = getattr(out, name, None)
-        if v is not None and not np.all(np.isfinite(np.asarray(v, dtype=float))):
+        if v is not None and not all(map(math.isfinite, _floats(v))):
             return f"non-finite {name}"
-    for name, v in estimates.items():
-        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+    vals = {name: _floats(v) for name, v in estimates.items()}
+    for name, v in vals.items():
+        if not all(map(math.isfinite, v)):
             return f"non-finite {name}"
-    m = estimates.get("m_bar_kg")
+    m = vals.get("m_bar_kg")
     if m is not None:
-        r = np.asarray(m, dtype=float) / float(nominal_mass_kg)
         lo, hi = bounds.mass_ratio
-        if np.any(r < lo) or np.any(r > hi):
-            return f"m_bar {np.round(np.asarray(m, float), 3).tolist()} kg outside {lo}-{hi}x nominal"
-    J = estimates.get("J_bar_kg_m2")
+        m0 = float(nominal_mass_kg)
+        if any(x / m0 < lo or x / m0 > hi for x in m):
+            return f"m_bar {[round(x, 3) for x in m]} kg outside {lo}-{hi}x nominal"
+    J = vals.get("J_bar_kg_m2")
     if J is not None:
-        r = np.asarray(J, dtype=float) / np.asarray(nominal_inertia_kg_m2, dtype=float)
         lo, hi = bounds.inertia_ratio
-        if np.any(r < lo) or np.any(r > hi):
+        if any(x / j0 < lo or x / j0 > hi for x, j0 in zip(J, _floats(nominal_inertia_kg_m2))):
             return f"J_bar outside {lo}-{hi}x nominal"
-    px = estimates.get("phi_x_bar_m_s2")
-    if px is not None and float(np.max(np.abs(px))) > bounds.phi_x_max_m_s2:
-        return f"|phi_x_bar| {float(np.max(np.abs(px))):.1f} m/s^2 > {bounds.phi_x_max_m_s2}"
-    pR = estimates.get("phi_R_bar_rad_s2")
-    if pR is not None and float(np.max(np.abs(pR))) > bounds.phi_R_max_rad_s2:
-        return f"|phi_R_bar| {float(np.max(np.abs(pR))):.1f} rad/s^2 > {bounds.phi_R_max_rad_s2}"
+    px = vals.get("phi_x_bar_m_s2")
+    if px is not None and max(map(abs, px)) > bounds.phi_x_max_m_s2:
+        return f"|phi_x_bar| {max(map(abs, px)):.1f} m/s^2 > {bounds.phi_x_max_m_s2}"
+    pR = vals.get("phi_R_bar_rad_s2")
+    if pR is not None and max(map(abs, pR)) > bounds.phi_R_max_rad_s2:
+        return f"|phi_R_bar| {max(map(abs, pR)):.1f} rad/s^2 > {bounds.phi_R_max_rad_s2}"
     return None
 
 

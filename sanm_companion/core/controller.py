@@ -17,7 +17,7 @@ from sanm_companion.core.geometric import GeometricController
 from sanm_companion.core.params import VehicleParams
 from sanm_companion.core.sanm import SanmController
 
-__all__ = ["CONTROLLER_NAMES", "make_controller"]
+__all__ = ["CONTROLLER_NAMES", "make_controller", "step_estimates"]
 
 CONTROLLER_NAMES = ("geometric", "geometric-integral", "sanm")
 
@@ -39,3 +39,18 @@ def make_controller(name: str, cfg: ControllerConfig, nominal: VehicleParams, J_
     if name == "geometric-integral":
         return GeometricController(cfg, nominal, integral=True)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
+
+
+def step_estimates(state, out) -> dict:
+    """The estimates acting in a step, cheaply, for telemetry and safety checks.
+
+    Args:
+        state: the ControllerState the step returned.
+        out: the step's ControlOutput.
+    Returns:
+        ``m_bar_kg`` (3,) kg, ``J_bar_kg_m2`` (3,) kg m^2 (the baselines: nominal),
+        ``phi_x_bar_m_s2`` (3,) m/s^2 and ``phi_R_bar_rad_s2`` (3,) rad/s^2 (the
+        networks' outputs the step used; zeros for the baselines).
+    """
+    return {"m_bar_kg": 1.0 / state.inv_m_bar, "J_bar_kg_m2": 1.0 / state.inv_J_bar,
+            "phi_x_bar_m_s2": out.phi_x_bar_m_s2, "phi_R_bar_rad_s2": out.phi_R_bar_rad_s2}

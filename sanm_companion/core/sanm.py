@@ -170,10 +170,10 @@ class SanmController:
 
     # ------------------------------------------------------------------ step
     def step(self, st: ControllerState, meas: VehicleState, ref: TrajectorySample):
-        """One control step: (new state, ControlOutput, extras).
+        """One control step.
 
-        Returns a 2-tuple ``(new_state, output)``; ``self.last_phi`` holds the
-        (phi_x_bar, phi_R_bar) used in this step, (3,) each.
+        Returns ``(new_state, output)``; the output carries the phi_x_bar and phi_R_bar
+        this step used.
 
         Raises:
             ControlInputError: non-finite input or dt <= 0 (state unchanged).
@@ -269,11 +269,11 @@ class SanmController:
                               st.int_x_m_s, st.int_R_rad, st.steps + 1, st.saturated_steps + int(res.saturated))
         if dt > 0.0:
             self._update(new, st, dt, ex, ev, eR, eOm, F, M, f, res, hx, hR, Wx, WR)
-        self.last_phi = (phix, phiR)
-        # one array, sliced into the output's vectors (views; cheaper than 8 arrays)
-        buf = np.array((*F, *M, *Oc, *ex, *ev, *eR, *eOm, *c0, *c1, *c2))
+        # one array, sliced into the output's vectors (views; cheaper than 10 arrays)
+        buf = np.array((*F, *M, *Oc, *ex, *ev, *eR, *eOm, *c0, *c1, *c2, *phix, *phiR))
         out = ControlOutput(res.motor_cmd, buf[0:3], buf[3:6], f, res.f_N, res.M_frd_Nm, res.saturated,
-                            buf[21:30].reshape(3, 3), buf[6:9], buf[9:12], buf[12:15], buf[15:18], buf[18:21])
+                            buf[21:30].reshape(3, 3), buf[6:9], buf[9:12], buf[12:15], buf[15:18], buf[18:21],
+                            buf[30:33], buf[33:36])
         return new, out
 
     @staticmethod

@@ -74,6 +74,9 @@ class ControlOutput:
         R_c: commanded attitude, (3, 3).
         Omega_c_rad_s: commanded angular velocity, FRD of R_c, rad/s, (3,).
         e_x_m, e_v_m_s, e_R, e_Omega_rad_s: tracking errors (paper eq. errors), (3,) each.
+        phi_x_bar_m_s2: disturbance estimate used in this step, NED, m/s^2, (3,)
+            (SANM's translational networks; zeros for the baselines).
+        phi_R_bar_rad_s2: rotational disturbance estimate used, FRD, rad/s^2, (3,).
     """
 
     motor_cmd: np.ndarray
@@ -89,3 +92,5 @@ class ControlOutput:
     e_v_m_s: np.ndarray
     e_R: np.ndarray
     e_Omega_rad_s: np.ndarray
+    phi_x_bar_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    phi_R_bar_rad_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))

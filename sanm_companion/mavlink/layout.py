@@ -98,6 +98,11 @@ def _offsets(fields):
 
 _SANM_OFF, SANM_LEN = _offsets(SANM_FIELDS)
 _TRUTH_OFF, TRUTH_LEN = _offsets(TRUTH_FIELDS)
+# empty payloads: every defined field NaN (missing), unused slots 0
+_TEMPLATE = {
+    aid: tuple(math.nan if k < length else 0.0 for k in range(DEBUG_ARRAY_LEN))
+    for aid, length in ((SANM_ARRAY_ID, SANM_LEN), (TRUTH_ARRAY_ID, TRUTH_LEN))
+}
 
 
 def _layout(array_id: int):
@@ -109,19 +114,26 @@ def _layout(array_id: int):
 
 
 def pack(array_id: int, values: Mapping[str, float | Sequence[float] | np.ndarray]) -> list[float]:
-    """Fill a 58-float list from named values; missing fields are NaN, unused slots 0."""
+    """Fill a 58-float list from named values; missing fields are NaN, unused slots 0.
+
+    Runs every control step: plain Python on small sequences (no numpy per field).
+    """
     off = _layout(array_id)
-    data = [0.0] * DEBUG_ARRAY_LEN
-    for name, (k, n) in off.items():
-        data[k:k + n] = [math.nan] * n
+    data = list(_TEMPLATE[array_id])
     for name, v in values.items():
-        if name not in off:
+        slot = off.get(name)
+        if slot is None:
             raise KeyError(f"field {name!r} is not in DEBUG_FLOAT_ARRAY {array_id}")
-        k, n = off[name]
-        arr = np.atleast_1d(np.asarray(v, dtype=float)).ravel()
-        if arr.size != n:
-            raise ValueError(f"field {name!r} needs {n} values, got {arr.size}")
-        data[k:k + n] = arr.tolist()
+        k, n = slot
+        if isinstance(v, np.ndarray):
+            flat = v.ravel().tolist()
+        elif isinstance(v, (list, tuple)):
+            flat = [float(x) for x in v]
+        else:
+            flat = [float(v)]
+        if len(flat) != n:
+            raise ValueError(f"field {name!r} needs {n} values, got {len(flat)}")
+        data[k:k + n] = flat
     return data
 
 
