@@ -42,7 +42,6 @@ import numpy as np
 
 from sanm_companion.app import flight as fl
 from sanm_companion.app import safety as sf
-from sanm_companion.core.controller import step_estimates
 from sanm_companion.core.errors import ControlInputError, ControlOutputError
 from sanm_companion.core.so3 import psi_R
 from sanm_companion.mavlink import layout
@@ -469,7 +468,7 @@ class FlyDaemon:
         ref = self.reference.sample(max(0.0, t_rel))
         try:
             cst, out = self.ctrl.step(self.cst, state, ref)
-            est = step_estimates(cst, out)
+            est = self.ctrl.estimates(cst, out)
             fault = None
             if self.controller_name != "geometric":
                 fault = sf.output_fault(out, est, self.mission.nominal.mass_kg,
@@ -512,7 +511,7 @@ class FlyDaemon:
             self._status(f"geometric baseline refused this state: {exc}", "critical")
             self.cst = cst
             return cst, None, None
-        return cst, out, step_estimates(cst, out)
+        return cst, out, self.ctrl.estimates(cst, out)
 
     def _flush_telemetry(self) -> None:
         args, self._pending_tlm = self._pending_tlm, None

@@ -35,10 +35,14 @@ import numpy as np
 
 from sanm_companion.metrics import TrackingMetrics, attitude_angle_rad, tracking_metrics
 
-__all__ = ["SimResult", "run_scenario", "DIVERGE_POS_ERR_M"]
+__all__ = ["SimResult", "run_scenario", "DIVERGE_POS_ERR_M", "DIVERGE_ATT_HOLD_S"]
 
 DIVERGE_POS_ERR_M = 5.0
 """Default position error norm, m, beyond which a run counts as diverged and stops."""
+
+DIVERGE_ATT_HOLD_S = 0.25
+"""A run also counts as diverged (turned over) when its attitude error stays above 90 deg
+this long, s."""
 
 ATTITUDE_LOG_RATE_HZ = 50.0
 HEARTBEAT_LOG_RATE_HZ = 1.0
@@ -125,7 +129,7 @@ def _json_safe(x):
 
 def run_scenario(scenario, controller_name: str | None = None, log_path: str | os.PathLike | None = None,
                  *, controller_config=None, diverge_pos_err_m: float = DIVERGE_POS_ERR_M,
-                 duration_s: float | None = None) -> SimResult:
+                 duration_s: float | None = None, measure=None, observer=None) -> SimResult:
     """Fly ``scenario`` with one controller in one process.
 
     Args:
@@ -136,6 +140,14 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
         controller_config: settings to use instead of the scenario's gains file (ablations).
         diverge_pos_err_m: stop as diverged beyond this position error norm, m.
         duration_s: fly this long instead of the scenario's ``duration_s``, s.
+        measure: optional ``f(true_state) -> VehicleState``: what the controller sees
+            (e.g. state noise). Metrics and the divergence checks always use the TRUE state.
+        observer: optional ``f(k, true_state, ref, out, controller_state)`` called after
+            every control step (time series, weight norms); must not modify its arguments.
+
+    The run stops as diverged when the true position error exceeds
+    ``diverge_pos_err_m`` or the attitude error stays above 90 deg for
+    ``DIVERGE_ATT_HOLD_S`` (the vehicle turned over).
 
     Returns:
         :class:`SimResult`.
@@ -171,6 +183,8 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
                          initial_position_ned_m=scenario.initial_position_ned_m,
                          initial_yaw_rad=scenario.initial_yaw_rad, on_ground=False)
     diverged_reason = ""
+    flipped = 0
+    flip_steps = max(1, int(round(DIVERGE_ATT_HOLD_S * scenario.control_rate_hz)))
     k = 0
     i_phys = 0
     truth = None
@@ -189,25 +203,37 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
             else:
                 meas = vehicle.state()
             ref = traj.sample(meas.t_s)
+            seen = meas if measure is None else measure(meas)
             try:  # the controller refuses a non-finite state (and dt <= 0)
-                st, out = ctrl.step(st, meas, ref)
+                st, out = ctrl.step(st, seen, ref)
             except ControlInputError as exc:
                 diverged_reason = f"controller refused its input at t = {meas.t_s:.3f} s: {exc}"
                 break
-            e_x = out.e_x_m
+            e_x = out.e_x_m if measure is None else meas.x_ned_m - ref.x_ned_m   # true error
             t_log[k] = meas.t_s
             e_log[k] = e_x
             R_log[k] = meas.R
             Rc_log[k] = out.R_c
             sat_log[k] = out.saturated
             if log is not None:
-                log.step(k, truth, meas, ref, out, ctrl.estimates(st), st, PHASE_CODES["sim"])
+                log.step(k, truth, seen, ref, out, ctrl.estimates(st, out), st, PHASE_CODES["sim"])
+            if observer is not None:
+                observer(k, meas, ref, out, st)
             k += 1
             e_norm = math.sqrt(float(e_x @ e_x))
             if not e_norm <= diverge_pos_err_m:
                 diverged_reason = (f"position error {e_norm:.3g} m exceeded {diverge_pos_err_m:g} m "
                                    f"at t = {meas.t_s:.3f} s")
                 break
+            # cos of the attitude error angle = (tr(R_c^T R) - 1) / 2
+            if 0.5 * (float(np.vdot(out.R_c, meas.R)) - 1.0) < 0.0:
+                flipped += 1
+                if flipped >= flip_steps:
+                    diverged_reason = (f"attitude error above 90 deg for {DIVERGE_ATT_HOLD_S:g} s "
+                                       f"at t = {meas.t_s:.3f} s (turned over)")
+                    break
+            else:
+                flipped = 0
             if k >= n_ctrl:
                 break
             cmd = out.motor_cmd
@@ -238,8 +264,9 @@ def run_scenario(scenario, controller_name: str | None = None, log_path: str | o
     att = attitude_angle_rad(R_log[:k], Rc_log[:k])
     m = tracking_metrics(metrics_t, e_log[:k], att, sat_log[:k], t_from_s=scenario.settle_s)
     sim_time = float(metrics_t[-1]) if k else 0.0
-    est = {key: np.atleast_1d(np.asarray(v, dtype=float)).tolist()
-           for key, v in ctrl.estimates(st).items()}
+    # the estimates acting in the last step (as the tlog's last SANM record has them)
+    last = ctrl.estimates(st, out) if k else ctrl.estimates(st)
+    est = {key: np.atleast_1d(np.asarray(v, dtype=float)).tolist() for key, v in last.items()}
     true = _truth_values(final_truth, scenario.J_known) if final_truth is not None else {}
     return SimResult(
         scenario=scenario.name, controller=name,

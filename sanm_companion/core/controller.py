@@ -5,7 +5,9 @@ Every controller has::
     name: str
     initial_state() -> ControllerState
     step(state, meas: VehicleState, ref: TrajectorySample) -> (ControllerState, ControlOutput)
-    estimates(state) -> {"m_bar_kg", "J_bar_kg_m2", "phi_x_bar_m_s2", "phi_R_bar_rad_s2"}
+    estimates(state, out=None) -> {"m_bar_kg", "J_bar_kg_m2", "phi_x_bar_m_s2", "phi_R_bar_rad_s2"}
+        (with ``out``, the step's ControlOutput: the disturbance estimates that step used;
+        without: the networks evaluated at zero error)
 
 and is itself immutable after construction (all memory is in the state object).
 """
@@ -17,7 +19,7 @@ from sanm_companion.core.geometric import GeometricController
 from sanm_companion.core.params import VehicleParams
 from sanm_companion.core.sanm import SanmController
 
-__all__ = ["CONTROLLER_NAMES", "make_controller", "step_estimates"]
+__all__ = ["CONTROLLER_NAMES", "make_controller"]
 
 CONTROLLER_NAMES = ("geometric", "geometric-integral", "sanm")
 
@@ -40,17 +42,3 @@ def make_controller(name: str, cfg: ControllerConfig, nominal: VehicleParams, J_
         return GeometricController(cfg, nominal, integral=True)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
 
-
-def step_estimates(state, out) -> dict:
-    """The estimates acting in a step, cheaply, for telemetry and safety checks.
-
-    Args:
-        state: the ControllerState the step returned.
-        out: the step's ControlOutput.
-    Returns:
-        ``m_bar_kg`` (3,) kg, ``J_bar_kg_m2`` (3,) kg m^2 (the baselines: nominal),
-        ``phi_x_bar_m_s2`` (3,) m/s^2 and ``phi_R_bar_rad_s2`` (3,) rad/s^2 (the
-        networks' outputs the step used; zeros for the baselines).
-    """
-    return {"m_bar_kg": 1.0 / state.inv_m_bar, "J_bar_kg_m2": 1.0 / state.inv_J_bar,
-            "phi_x_bar_m_s2": out.phi_x_bar_m_s2, "phi_R_bar_rad_s2": out.phi_R_bar_rad_s2}

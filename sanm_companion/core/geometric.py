@@ -99,8 +99,8 @@ class GeometricController:
         return ControllerState(None, np.full(3, 1.0 / self.m), 1.0 / np.diag(self.J),
                                np.zeros((3, l_x)), np.zeros((3, l_R)))
 
-    def estimates(self, st: ControllerState) -> dict[str, np.ndarray]:
-        """The nominal model (this controller does not adapt)."""
+    def estimates(self, st: ControllerState, out: ControlOutput | None = None) -> dict[str, np.ndarray]:
+        """The nominal model and zero disturbance estimates (this controller does not adapt)."""
         return {"m_bar_kg": np.full(3, self.m), "J_bar_kg_m2": np.diag(self.J).copy(),
                 "phi_x_bar_m_s2": np.zeros(3), "phi_R_bar_rad_s2": np.zeros(3)}
 

@@ -151,22 +151,24 @@ class SanmController:
         return ControllerState(None, np.full(3, 1.0 / self.m0), 1.0 / self.J0,
                                np.zeros((3, self.nx.neurons)), np.zeros((3, self.nR.neurons)))
 
-    def estimates(self, st: ControllerState, meas: VehicleState | None = None,
-                  ref: TrajectorySample | None = None) -> dict[str, np.ndarray]:
-        """Current estimates: m_bar (3,) kg, J_bar (3,) kg m^2, and phi_x_bar (3,) m/s^2,
-        phi_R_bar (3,) rad/s^2 (the networks evaluated at the errors of ``meas``/``ref``,
-        or at zero error if not given)."""
-        if meas is None or ref is None:
-            Xx = np.zeros((3, 2))
-            XR = np.zeros((3, 2))
+    def estimates(self, st: ControllerState, out: ControlOutput | None = None) -> dict[str, np.ndarray]:
+        """Current estimates: m_bar (3,) kg, J_bar (3,) kg m^2, phi_x_bar (3,) m/s^2 and
+        phi_R_bar (3,) rad/s^2.
+
+        Args:
+            st: the controller state.
+            out: the ControlOutput of the step that produced ``st``: its phi values (the
+                ones that step used) are reported. Without it the networks are evaluated at
+                zero error.
+        """
+        if out is not None:
+            phix, phiR = out.phi_x_bar_m_s2, out.phi_R_bar_rad_s2
         else:
-            out = self.step(st.copy(), meas, ref)[1]
-            Xx = np.stack([out.e_x_m, out.e_v_m_s], 1)
-            XR = np.stack([out.e_R, out.e_Omega_rad_s], 1)
-        hx = rbf(Xx * self._inv_scale_x, self.nx.centres, self.nx.widths)
-        hR = rbf(XR * self._inv_scale_R, self.nR.centres, self.nR.widths)
+            zero = np.zeros((3, 2))
+            phix = (st.W_x * rbf(zero, self.nx.centres, self.nx.widths)).sum(1)
+            phiR = (st.W_R * rbf(zero, self.nR.centres, self.nR.widths)).sum(1)
         return {"m_bar_kg": 1.0 / st.inv_m_bar, "J_bar_kg_m2": 1.0 / st.inv_J_bar,
-                "phi_x_bar_m_s2": (st.W_x * hx).sum(1), "phi_R_bar_rad_s2": (st.W_R * hR).sum(1)}
+                "phi_x_bar_m_s2": phix, "phi_R_bar_rad_s2": phiR}
 
     # ------------------------------------------------------------------ step
     def step(self, st: ControllerState, meas: VehicleState, ref: TrajectorySample):

@@ -1,11 +1,10 @@
 """A recording closed loop for the evaluation: time series, state noise, weight norms.
 
-``sanm_companion.app.sim_loop.run_scenario`` returns summary metrics only. The
-convergence fit needs the position-error time series and the long run needs state noise
-and the largest network-weight norms, so this module flies the same loop
-(same rates, same actuator delay handling, same divergence stop, same metrics module)
-and records them. ``tests/app/test_eval.py`` checks that, without noise, it reproduces
-``run_scenario``'s metrics.
+The loop itself is ``sanm_companion.app.sim_loop.run_scenario`` (same rates, actuator
+delay, divergence checks and metrics); this module adds, through its ``measure`` and
+``observer`` hooks, what the evaluation needs beyond the summary: the position-error time
+series (convergence fit), state noise and the extremes of the weights and estimates
+(long run).
 
 State noise (``StateNoise``) is added to what the controller sees, never to the vehicle:
 white Gaussian per control step on x, v, Omega, and an attitude perturbation
@@ -17,12 +16,11 @@ ones (``x - x_d`` from the vehicle's truth), so noise shows up only through cont
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sanm_companion.metrics import TrackingMetrics, attitude_angle_rad, tracking_metrics
+from sanm_companion.metrics import TrackingMetrics
 
 __all__ = ["RecordedRun", "fly_recorded", "rotation_exp"]
 
@@ -88,32 +86,32 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
         noise: ``sanm_companion.eval.suite.StateNoise`` or None.
         noise_seed: seed of the state noise generator.
         diverge_pos_err_m: stop as diverged beyond this TRUE position error norm, m.
-        estimate_every: evaluate the estimates (for their extremes) every this many steps.
+        estimate_every: sample the estimates (for their extremes) every this many steps.
     """
+    from sanm_companion.app.sim_loop import run_scenario
     from sanm_companion.core.controller import make_controller
-    from sanm_companion.core.errors import ControlInputError
-    from sim_bridge.vehicle import JSBSimQuad
 
-    ctrl = make_controller(law, cfg, scenario.nominal, J_known=scenario.J_known)
-    st = ctrl.initial_state()
-    traj = scenario.trajectory
-    duration = float(scenario.duration_s if duration_s is None else duration_s)
-    n_sub = scenario.physics_steps_per_control
-    delay_steps = scenario.actuator_delay_steps
-    n_ctrl = int(math.floor(duration * scenario.control_rate_hz + 1e-9)) + 1
     rng = np.random.default_rng(noise_seed)
-    noisy = noise is not None and noise.any
+    measure = None
+    if noise is not None and noise.any:
+        def measure(meas):
+            return replace(
+                meas,
+                x_ned_m=meas.x_ned_m + noise.position_m * rng.standard_normal(3),
+                v_ned_m_s=meas.v_ned_m_s + noise.velocity_m_s * rng.standard_normal(3),
+                R=meas.R @ rotation_exp(noise.attitude_rad * rng.standard_normal(3)),
+                Omega_frd_rad_s=meas.Omega_frd_rad_s + noise.rate_rad_s * rng.standard_normal(3))
 
-    t_log = np.full(n_ctrl, np.nan)
-    e_log = np.full((n_ctrl, 3), np.nan)
-    R_log = np.empty((n_ctrl, 3, 3))
-    Rc_log = np.empty((n_ctrl, 3, 3))
-    sat_log = np.zeros(n_ctrl, dtype=bool)
-    max_wx = max_wr = 0.0
+    # the same controller object run_scenario builds, to read its estimates
+    ctrl = make_controller(law, cfg, scenario.nominal, J_known=scenario.J_known)
+    t_rec: list[float] = []
+    e_rec: list[np.ndarray] = []
     row_wx = np.zeros(3)
     row_wr = np.zeros(3)
+    norms = [0.0, 0.0]
     ext_max: dict[str, np.ndarray] = {}
     ext_min: dict[str, np.ndarray] = {}
+    last = {}
 
     def track(est):
         for key, v in est.items():
@@ -125,85 +123,29 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
                 ext_max[key] = np.abs(a).copy()
                 ext_min[key] = a.copy()
 
-    vehicle = JSBSimQuad(scenario.vehicle, scenario.disturbances,
-                         physics_rate_hz=scenario.physics_rate_hz, seed=scenario.seed,
-                         initial_position_ned_m=scenario.initial_position_ned_m,
-                         initial_yaw_rad=scenario.initial_yaw_rad, on_ground=False)
-    diverged_reason = ""
-    k = 0
-    i_phys = 0
-    try:
-        vehicle.start()
-        pending: deque = deque()
-        current = None
-        while k < n_ctrl:
-            truth = vehicle.truth()
-            meas = truth.as_state()
-            ref = traj.sample(meas.t_s)
-            seen = meas
-            if noisy:
-                seen = replace(
-                    meas,
-                    x_ned_m=meas.x_ned_m + noise.position_m * rng.standard_normal(3),
-                    v_ned_m_s=meas.v_ned_m_s + noise.velocity_m_s * rng.standard_normal(3),
-                    R=meas.R @ rotation_exp(noise.attitude_rad * rng.standard_normal(3)),
-                    Omega_frd_rad_s=meas.Omega_frd_rad_s + noise.rate_rad_s * rng.standard_normal(3))
-            try:
-                st, out = ctrl.step(st, seen, ref)
-            except ControlInputError as exc:
-                diverged_reason = f"controller refused its input at t = {meas.t_s:.3f} s: {exc}"
-                break
-            e_x = np.asarray(meas.x_ned_m, dtype=float) - np.asarray(ref.x_ned_m, dtype=float)
-            t_log[k] = meas.t_s
-            e_log[k] = e_x
-            R_log[k] = meas.R
-            Rc_log[k] = out.R_c
-            sat_log[k] = out.saturated
-            rx = np.linalg.norm(st.W_x, axis=1)
-            rr = np.linalg.norm(st.W_R, axis=1)
-            np.maximum(row_wx, rx, out=row_wx)
-            np.maximum(row_wr, rr, out=row_wr)
-            max_wx = max(max_wx, float(math.sqrt(rx @ rx)))
-            max_wr = max(max_wr, float(math.sqrt(rr @ rr)))
-            if k % estimate_every == 0:
-                track(ctrl.estimates(st))
-            k += 1
-            e_norm = math.sqrt(float(e_x @ e_x))
-            if not e_norm <= diverge_pos_err_m:
-                diverged_reason = (f"position error {e_norm:.3g} m exceeded {diverge_pos_err_m:g} m "
-                                   f"at t = {meas.t_s:.3f} s")
-                break
-            if k >= n_ctrl:
-                break
-            cmd = out.motor_cmd
-            if delay_steps == 0:
-                vehicle.step(cmd, n_sub)
-                i_phys += n_sub
-                continue
-            pending.append((i_phys + delay_steps, cmd))
-            if current is None:
-                current = cmd
-            end = i_phys + n_sub
-            while i_phys < end:
-                while pending and pending[0][0] <= i_phys:
-                    current = pending.popleft()[1]
-                nxt = pending[0][0] if pending else end
-                n = min(end, max(nxt, i_phys + 1)) - i_phys
-                vehicle.step(current, n)
-                i_phys += n
-    finally:
-        vehicle.close()
+    def observer(k, meas, ref, out, st):
+        t_rec.append(meas.t_s)
+        e_rec.append(meas.x_ned_m - ref.x_ned_m)
+        rx = np.linalg.norm(st.W_x, axis=1)
+        rr = np.linalg.norm(st.W_R, axis=1)
+        np.maximum(row_wx, rx, out=row_wx)
+        np.maximum(row_wr, rr, out=row_wr)
+        norms[0] = max(norms[0], float(math.sqrt(rx @ rx)))
+        norms[1] = max(norms[1], float(math.sqrt(rr @ rr)))
+        last["st"], last["out"] = st, out
+        if k % estimate_every == 0:
+            track(ctrl.estimates(st, out))
 
-    final = ctrl.estimates(st)
+    res = run_scenario(scenario, law, controller_config=cfg, diverge_pos_err_m=diverge_pos_err_m,
+                       duration_s=duration_s, measure=measure, observer=observer)
+    final = ctrl.estimates(last["st"], last["out"]) if last else {}
     track(final)
-    att = attitude_angle_rad(R_log[:k], Rc_log[:k])
-    m = tracking_metrics(t_log[:k], e_log[:k], att, sat_log[:k], t_from_s=scenario.settle_s)
     return RecordedRun(
-        t_s=t_log[:k].copy(), e_x_m=e_log[:k].copy(), metrics=m, diverged_reason=diverged_reason,
-        max_norm_W_x=max_wx, max_norm_W_R=max_wr,
+        t_s=np.asarray(t_rec), e_x_m=np.asarray(e_rec).reshape(-1, 3), metrics=res.metrics,
+        diverged_reason=res.diverged_reason, max_norm_W_x=norms[0], max_norm_W_R=norms[1],
         max_row_norm_W_x=row_wx.tolist(), max_row_norm_W_R=row_wr.tolist(),
         max_abs_estimates={key: v.tolist() for key, v in ext_max.items()},
         min_estimates={key: v.tolist() for key, v in ext_min.items()},
         final_estimates={key: np.atleast_1d(np.asarray(v, dtype=float)).tolist()
                          for key, v in final.items()},
-        sim_time_s=float(t_log[k - 1]) if k else 0.0)
+        sim_time_s=res.sim_time_s)

@@ -132,7 +132,7 @@ class _CountingController:
         out = ControlOutput(np.full(4, 1e-3 * st), z, z, 0.0, 0.0, z, False, np.eye(3), z, z, z, z, z)
         return st + 1, out
 
-    def estimates(self, st):
+    def estimates(self, st, out=None):
         return {"m_bar_kg": np.zeros(3), "J_bar_kg_m2": np.zeros(3),
                 "phi_x_bar_m_s2": np.zeros(3), "phi_R_bar_rad_s2": np.zeros(3)}
 
@@ -175,12 +175,33 @@ position_ned_m = [0.0, 0.0, -2.0]
 [disturbances.force]
 kind = "step"
 start_s = 0.5
-value_ned_N = [0.0, 0.0, -80.0]
+value_ned_N = [80.0, 0.0, 0.0]
 """)
     r = run_scenario(load_scenario(p), "geometric")
     assert r.diverged and "exceeded 5 m" in r.diverged_reason
-    assert 0.5 < r.sim_time_s < 3.0  # 80 N up on 1.5 kg: out of 5 m within about a second
+    # 80 N north on 1.5 kg with 28 N of thrust: blown out of 5 m within about a second
+    assert 0.5 < r.sim_time_s < 3.0
     assert r.max_pos_err_m > 5.0
+
+
+def test_turning_over_is_divergence(tmp_path):
+    """80 N up: F_d points down, b3c flips, the attitude error passes 90 deg and stays."""
+    p = tmp_path / "lift.toml"
+    p.write_text("""\
+name = "lift"
+duration_s = 10.0
+settle_s = 0.0
+[trajectory]
+type = "hover"
+position_ned_m = [0.0, 0.0, -2.0]
+[disturbances.force]
+kind = "step"
+start_s = 0.5
+value_ned_N = [0.0, 0.0, -80.0]
+""")
+    r = run_scenario(load_scenario(p), "geometric")
+    assert r.diverged and "turned over" in r.diverged_reason
+    assert r.max_att_deg > 90.0 and 0.5 < r.sim_time_s < 3.0
 
 
 # ----------------------------------------------------------------------------- command line

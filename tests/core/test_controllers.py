@@ -121,7 +121,7 @@ def test_constant_force_disturbance_makes_phi_x_bar_move_toward_it(cfg, iris, ax
     c = make_controller("sanm", cfg.with_sanm(slices=SliceMask(mass=(False,) * 3)), iris)
     plant = IdealPlant(iris.mass_kg, iris.inertia_diag_kg_m2, phi_x=phi)
     st, outs = fly(c, plant, hover_ref, 8.0)
-    est = c.estimates(st, plant.state(), hover_ref(plant.t))["phi_x_bar_m_s2"]
+    est = c.step(st.copy(), plant.state(), hover_ref(plant.t))[1].phi_x_bar_m_s2
     assert est[axis] == pytest.approx(1.5, rel=0.25)
     assert np.linalg.norm(outs[-1].e_x_m) < 0.05
 
@@ -133,7 +133,7 @@ def test_constant_moment_disturbance_makes_phi_R_bar_move_toward_it(cfg, iris, a
     c = make_controller("sanm", cfg.with_sanm(slices=SliceMask(inertia=(False,) * 3)), iris)
     plant = IdealPlant(iris.mass_kg, iris.inertia_diag_kg_m2, phi_R=phi)
     st, outs = fly(c, plant, hover_ref, 6.0)
-    est = c.estimates(st, plant.state(), hover_ref(plant.t))["phi_R_bar_rad_s2"]
+    est = c.step(st.copy(), plant.state(), hover_ref(plant.t))[1].phi_R_bar_rad_s2
     assert est[axis] == pytest.approx(2.0, rel=0.25)
 
 

@@ -193,8 +193,8 @@ class _NanAfter:
     def initial_state(self):
         return self.inner.initial_state()
 
-    def estimates(self, st):
-        return self.inner.estimates(st)
+    def estimates(self, st, out=None):
+        return self.inner.estimates(st, out)
 
     def step(self, st, meas, ref):
         import dataclasses
