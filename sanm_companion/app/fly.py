@@ -323,9 +323,16 @@ class FlyDaemon:
             # circulating, i.e. an extra period of delay)
             batch = self.link.receive()
             while batch and self.result_code is None:
-                for msg in batch:
+                for i, msg in enumerate(batch):
                     self._dispatch(msg, now)
                     if self.result_code is not None:
+                        # already received (and logged): keep the state count true to the
+                        # log, without acting on them
+                        for rest in batch[i + 1:]:
+                            if (rest.get_type() == "ODOMETRY"
+                                    and rest.get_srcSystem() == self.opt.target_system
+                                    and rest.get_srcComponent() == self.opt.target_component):
+                                self.source.accept(rest, now)
                         break
                 batch = self.link.receive() if self.result_code is None else []
             if self._pending_sp is not None:
