@@ -1,6 +1,6 @@
 """Time the evaluation suite: ``sanm-companion eval --suite default --jobs 2``.
 
-Target (issue 7): the default suite finishes within 10 minutes on a 2-core machine with
+Target: the default suite finishes within 10 minutes on a 2-core machine with
 2 workers. Prints the flights, the wall time, the sum of the flights' own loop time and
 whether the target was met; the reports land in ``--out``:
 

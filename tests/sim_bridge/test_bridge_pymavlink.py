@@ -1,4 +1,4 @@
-"""sim-bridge against a real pymavlink client over loopback (the issue's acceptance flight).
+"""sim-bridge against a real pymavlink client over loopback (arm, pre-stream, OFFBOARD, climb, failsafe, land, disarm).
 
 heartbeat seen; ODOMETRY requested at 250 Hz and received at that rate; parameter
 protocol; command refusals (pre-arm failure, OFFBOARD without setpoints, unsupported
