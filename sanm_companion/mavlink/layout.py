@@ -63,7 +63,7 @@ TRUTH_FIELDS: tuple[tuple[str, int, str], ...] = (
     ("t_s", 1, "s"),
     ("mass_kg", 1, "kg"),
     ("inertia_diag_kg_m2", 3, "kg m^2"),
-    ("force_dist_ned_N", 3, "N"),         # external disturbance force acting now (incl. wind drag)
+    ("force_dist_ned_N", 3, "N"),         # scripted external force acting now (body drag from wind excluded)
     ("moment_dist_frd_Nm", 3, "N m"),     # external disturbance moment acting now
     ("x_ned_m", 3, "m"),                  # true position
     ("v_ned_m_s", 3, "m/s"),              # true velocity
