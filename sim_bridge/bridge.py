@@ -55,6 +55,8 @@ from sim_bridge.link.scheduler import API_DEFAULT_RATES_HZ, GCS_DEFAULT_RATES_HZ
 __all__ = ["BridgeOptions", "NoiseSpec", "Bridge"]
 
 HEARTBEAT_PERIOD_S = 1.0
+# what the companion streams and the bridge only counts (rx_ignored): checked, not decoded
+IGNORED_RX_IDS = (mavlink.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT)
 
 
 @dataclass(frozen=True)
@@ -202,11 +204,11 @@ class Bridge:
         try:
             self.vehicle.start()
             api_rates = dict(API_DEFAULT_RATES_HZ, ODOMETRY=odom_hz, DEBUG_FLOAT_ARRAY=o.truth_on_api_hz)
-            api = UdpEndpoint(o.api_url, o.sysid, o.compid, "api")
+            api = UdpEndpoint(o.api_url, o.sysid, o.compid, "api", IGNORED_RX_IDS)
             self.links = [_Link(api, TelemetryScheduler(api_rates, physics_hz))]
             if o.gcs_url:
                 gcs_rates = dict(GCS_DEFAULT_RATES_HZ, DEBUG_FLOAT_ARRAY=o.truth_on_gcs_hz)
-                self.links.append(_Link(UdpEndpoint(o.gcs_url, o.sysid, o.compid, "gcs"),
+                self.links.append(_Link(UdpEndpoint(o.gcs_url, o.sysid, o.compid, "gcs", IGNORED_RX_IDS),
                                         TelemetryScheduler(gcs_rates, physics_hz)))
             for link in self.links:
                 link.ep.open()
@@ -386,8 +388,8 @@ class Bridge:
 
     def _send_telemetry(self, link: _Link, name: str) -> bool:
         mav, s, o, b = link.ep.mav, self.snap, self.opt, self.battery
-        if name == "ODOMETRY":
-            m = codec.encode_odometry(mav, s)
+        if name == "ODOMETRY":   # every tick: the fields straight to the packer
+            return link.ep.send_fields(codec.ODOMETRY_CLASS, codec.odometry_fields(s))
         elif name == "ATTITUDE_QUATERNION":
             m = codec.encode_attitude_quaternion(mav, s)
         elif name == "ATTITUDE":

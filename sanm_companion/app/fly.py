@@ -52,16 +52,53 @@ from sanm_companion.mavlink.layout import PHASE_CODES
 codec = None
 
 
+_fast_pack = None
+
+
 def _import_codec():
-    global codec
+    global codec, _fast_pack
     if codec is None:
         from sanm_companion.mavlink import codec as _codec
+        from sanm_companion.mavlink.fastpath import pack
 
-        codec = _codec
+        codec, _fast_pack = _codec, pack
     return codec
 
 __all__ = ["FlyOptions", "FlyDaemon", "add_arguments", "run", "options_from_args",
            "DEFAULT_CONNECT", "DEFAULT_MISSION"]
+
+_SANM_SLOTS = tuple((name, n) for name, n, _ in layout.SANM_FIELDS)
+_SANM_PAD = [0.0] * (layout.DEBUG_ARRAY_LEN - sum(n for _, n in _SANM_SLOTS))
+
+
+def _pack_sanm(values: dict) -> list:
+    """``layout.pack(SANM_ARRAY_ID, values)`` (the same list), built in slot order.
+
+    The per-step case, every field present, is concatenated directly; anything else
+    (a field missing, unknown or of the wrong length) goes to ``layout.pack``, which
+    fills the gaps or raises.
+    """
+    if len(values) != len(_SANM_SLOTS):
+        return layout.pack(layout.SANM_ARRAY_ID, values)
+    data = []
+    for name, n in _SANM_SLOTS:
+        v = values.get(name)
+        if isinstance(v, np.ndarray):
+            flat = v.ravel().tolist()
+        elif isinstance(v, (list, tuple)):
+            flat = [float(x) for x in v]
+        elif v is None:
+            return layout.pack(layout.SANM_ARRAY_ID, values)
+        else:
+            data.append(float(v))
+            if n != 1:
+                return layout.pack(layout.SANM_ARRAY_ID, values)
+            continue
+        if len(flat) != n:
+            return layout.pack(layout.SANM_ARRAY_ID, values)
+        data += flat
+    return data + _SANM_PAD
+
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14540"
 DEFAULT_MISSION = "figure8_wind"
@@ -545,9 +582,9 @@ class FlyDaemon:
         if len(out.motor_cmd) == 4:
             values["motor_cmd"] = out.motor_cmd
         t_us = int(round(state.t_s * 1e6))
-        self.link.send(codec.debug_float_array(self.link.mav, t_us, layout.SANM_ARRAY_NAME,
-                                               layout.SANM_ARRAY_ID,
-                                               layout.pack(layout.SANM_ARRAY_ID, values)))
+        fields = codec.debug_float_array_fields(t_us, layout.SANM_ARRAY_NAME, layout.SANM_ARRAY_ID,
+                                                _pack_sanm(values))
+        self.link.send_packet(_fast_pack(self.link.mav, codec.DEBUG_FLOAT_ARRAY_CLASS, fields))
         # low-rate NAMED_VALUE_FLOAT for ground stations (vehicle time)
         self._recent.append((state.t_s, bool(out.saturated)))
         while self._recent and self._recent[0][0] < state.t_s - 1.0:

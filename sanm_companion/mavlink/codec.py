@@ -36,7 +36,8 @@ __all__ = [
     "odometry_to_state", "state_to_odometry", "decode_heartbeat", "px4_custom_mode",
     "px4_mode_name", "actuator_setpoint", "companion_heartbeat", "statustext_chunks",
     "command_long", "set_message_interval", "debug_float_array", "named_value_float",
-    "MAV_RESULT_NAMES", "SEVERITY",
+    "MAV_RESULT_NAMES", "SEVERITY", "actuator_setpoint_fields", "debug_float_array_fields",
+    "SET_ACTUATOR_CONTROL_TARGET_CLASS", "DEBUG_FLOAT_ARRAY_CLASS",
 ]
 
 COMPANION_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
@@ -202,13 +203,28 @@ def actuator_setpoint(mav, t_state_us: int, motor_cmd: Sequence[float], target_s
     Raises:
         CodecError: a non-finite command (a NaN never reaches a motor) or more than 8.
     """
-    u = np.asarray(motor_cmd, dtype=float).reshape(-1).tolist()
+    return mav.set_actuator_control_target_encode(
+        *actuator_setpoint_fields(t_state_us, motor_cmd, target_system, target_component))
+
+
+SET_ACTUATOR_CONTROL_TARGET_CLASS = mavlink.MAVLink_set_actuator_control_target_message
+DEBUG_FLOAT_ARRAY_CLASS = mavlink.MAVLink_debug_float_array_message
+
+
+def actuator_setpoint_fields(t_state_us: int, motor_cmd: Sequence[float], target_system: int,
+                             target_component: int) -> tuple:
+    """The fields of :func:`actuator_setpoint`'s message in declaration order (same checks,
+    same errors), for ``fastpath.pack(mav, SET_ACTUATOR_CONTROL_TARGET_CLASS, fields)``."""
+    if type(motor_cmd) is list and all(type(c) is float for c in motor_cmd):
+        u = motor_cmd  # already what the conversion below gives
+    else:
+        u = np.asarray(motor_cmd, dtype=float).reshape(-1).tolist()
     if len(u) > 8:
         raise CodecError(f"{len(u)} motor commands do not fit SET_ACTUATOR_CONTROL_TARGET (8)")
     if not all(map(_isfinite, u)):
         raise CodecError(f"refusing to send a non-finite motor command {u}")
     u = [min(1.0, max(0.0, c)) for c in u] + [0.0] * (8 - len(u))
-    return mav.set_actuator_control_target_encode(int(t_state_us), 0, target_system, target_component, u)
+    return (int(t_state_us), 0, target_system, target_component, u)
 
 
 # --------------------------------------------------------------------------- commands
@@ -241,7 +257,13 @@ def statustext_chunks(mav, text: str, severity: str = "info") -> list:
 
 def debug_float_array(mav, t_state_us: int, name: str, array_id: int, data: Sequence[float]):
     """DEBUG_FLOAT_ARRAY (350): ``name`` (<= 10 chars), ``array_id``, 58 floats."""
-    return mav.debug_float_array_encode(int(t_state_us), name.encode("ascii"), int(array_id), list(data))
+    return mav.debug_float_array_encode(*debug_float_array_fields(t_state_us, name, array_id, data))
+
+
+def debug_float_array_fields(t_state_us: int, name: str, array_id: int, data: Sequence[float]) -> tuple:
+    """The fields of :func:`debug_float_array`'s message in declaration order, for
+    ``fastpath.pack(mav, DEBUG_FLOAT_ARRAY_CLASS, fields)``."""
+    return (int(t_state_us), name.encode("ascii"), int(array_id), list(data))
 
 
 def named_value_float(mav, time_boot_ms: int, name: str, value: float):

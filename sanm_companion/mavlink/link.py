@@ -8,7 +8,9 @@ Connection URLs (pymavlink's spelling; ``udpin://`` and ``udpout://`` are accept
 
 The socket is non-blocking: :meth:`MavlinkLink.receive` returns what has arrived and
 never waits, so the caller's ``select`` loop owns all waiting. Each datagram is parsed
-on its own (MAVLink over UDP never splits a packet across datagrams): a CRC error, an
+on its own (MAVLink over UDP never splits a packet across datagrams; a datagram holding
+one good unsigned MAVLink 2 packet takes :mod:`sanm_companion.mavlink.fastpath`, the
+rest pymavlink's parser, with the same result): a CRC error, an
 unknown message id, junk, or a truncated packet is counted and dropped, and the
 parser starts clean on the next datagram. Every good message received and every
 message sent is appended to the tlog (if one is given) with a wall-clock stamp.
@@ -29,6 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from sanm_companion.mavlink.fastpath import FastDecoder, pack_message  # noqa: E402
 from sanm_companion.mavlink.tlog_writer import TlogWriter  # noqa: E402
 
 __all__ = ["LinkError", "LinkCounters", "MavlinkLink", "parse_url"]
@@ -106,6 +109,7 @@ class MavlinkLink:
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
+        self._fast = FastDecoder()  # one good unsigned MAVLink 2 packet; the rest goes to pymavlink
         self.tlog = tlog
         self.wall_clock = wall_clock
         self.counters = LinkCounters()
@@ -158,8 +162,11 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ sending
     def send(self, msg) -> bool:
-        """Pack ``msg`` with this link's encoder and send it; False if not sent."""
-        return self.send_packet(msg.pack(self.mav))
+        """Pack ``msg`` with this link's encoder and send it; False if not sent.
+
+        The bytes are those of ``msg.pack(self.mav)`` (:func:`fastpath.pack_message`).
+        """
+        return self.send_packet(pack_message(self.mav, msg))
 
     def send_packet(self, packet: bytes) -> bool:
         """Send one packed MAVLink packet (built with :attr:`mav`); False if not sent.
@@ -207,6 +214,12 @@ class MavlinkLink:
         return out
 
     def _parse(self, data: bytes) -> list:
+        m = self._fast.decode(data)
+        if m is not None:  # the same message pymavlink would return (see fastpath)
+            if self.tlog is not None:
+                self.tlog.write(m.get_msgbuf())
+            self.counters.rx_messages += 1
+            return [m]
         p = self._parser
         try:
             msgs = p.parse_buffer(data) or []

@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from sanm_companion.mavlink import codec
+from sanm_companion.mavlink.fastpath import pack
 from sanm_companion.mavlink.link import MavlinkLink
 
 __all__ = ["ActuatorSetpointSink"]
@@ -83,8 +84,8 @@ class ActuatorSetpointSink:
             raise codec.CodecError(f"refusing to send a non-finite motor command {vals}")
         if min(vals) < 0.0 or max(vals) > 1.0:
             self.n_clamped += 1
-        msg = codec.actuator_setpoint(self.link.mav, t_state_us, vals, self.target_system,
-                                      self.target_component)
-        ok = self.link.send(msg)
+        # the bytes of codec.actuator_setpoint(...).pack(mav), without the message object
+        fields = codec.actuator_setpoint_fields(t_state_us, vals, self.target_system, self.target_component)
+        ok = self.link.send_packet(pack(self.link.mav, codec.SET_ACTUATOR_CONTROL_TARGET_CLASS, fields))
         self.n_sent += int(ok)
         return ok

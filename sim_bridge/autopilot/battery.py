@@ -38,8 +38,22 @@ class Battery:
 
     def step(self, motor_cmd: np.ndarray, dt_s: float) -> None:
         """Draw current for ``dt_s`` s at normalized motor commands ``motor_cmd`` (n,)."""
-        u = np.clip(np.asarray(motor_cmd, dtype=float), 0.0, 1.0)
-        self.current_A = self.idle_current_A + self.full_current_A * float(np.mean(u ** 3)) if u.size else self.idle_current_A
+        vals = np.ravel(np.asarray(motor_cmd, dtype=float)).tolist()
+        n = len(vals)
+        if 0 < n < 8:
+            # the numbers of np.mean(np.clip(u, 0, 1) ** 3) at a fraction of the cost: the
+            # clip on floats (NaN kept), the cube by numpy's own power, then numpy's order
+            # of summation for fewer than 8 values (left to right) and the division by n
+            cubes = (np.array([0.0 if c < 0.0 else (1.0 if c > 1.0 else c) for c in vals]) ** 3).tolist()
+            acc = cubes[0]
+            for c in cubes[1:]:
+                acc += c
+            self.current_A = self.idle_current_A + self.full_current_A * (acc / n)
+        elif n:
+            u = np.clip(np.asarray(motor_cmd, dtype=float), 0.0, 1.0)
+            self.current_A = self.idle_current_A + self.full_current_A * float(np.mean(u ** 3))
+        else:
+            self.current_A = self.idle_current_A
         self.consumed_mAh = min(self.capacity_mAh, self.consumed_mAh + self.current_A * dt_s / 3.6)
 
     @property

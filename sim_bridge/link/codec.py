@@ -40,6 +40,7 @@ __all__ = [
     "encode_actuator_output_status", "encode_truth", "encode_statustext_chunks",
     "encode_param_value", "decode_param_value", "encode_autopilot_version",
     "decode_actuator_controls", "SENSORS_PRESENT", "MSG_IDS", "MSG_NAMES",
+    "odometry_fields", "ODOMETRY_CLASS",
 ]
 
 SEA_LEVEL_PRESSURE_PA = 101325.0
@@ -180,10 +181,19 @@ def encode_heartbeat(mav, mode: FlightMode, armed: bool, failsafe: bool):
 
 def encode_odometry(mav, s: Snapshot):
     """ODOMETRY: pose in LOCAL_NED, twist in BODY_FRD (velocity R^T v), SI; covariances unknown."""
+    return mav.odometry_encode(*odometry_fields(s))
+
+
+ODOMETRY_CLASS = mavlink.MAVLink_odometry_message
+
+
+def odometry_fields(s: Snapshot) -> tuple:
+    """The fields of :func:`encode_odometry`'s message in declaration order (``odometry_encode``
+    arguments), for ``UdpEndpoint.send_fields(ODOMETRY_CLASS, ...)``."""
     v_body = s.R.T @ s.v_ned_m_s
     cov = [math.nan] + [0.0] * 20
     q = [float(c) for c in s.q_wxyz]
-    return mav.odometry_encode(
+    return (
         s.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
         float(s.x_ned_m[0]), float(s.x_ned_m[1]), float(s.x_ned_m[2]), q,
         float(v_body[0]), float(v_body[1]), float(v_body[2]),

@@ -12,7 +12,10 @@ everything ("answer whoever speaks"); a udpin link keeps its last peer even when
 falls silent. Traffic from an address that never sent anything for us (junk, other
 systems) never redirects the link.
 
-Each datagram is parsed on its own (a truncated datagram never corrupts the next one).
+Each datagram is parsed on its own (a truncated datagram never corrupts the next one);
+a datagram holding one good unsigned MAVLink 2 packet is decoded by
+``sanm_companion.mavlink.fastpath`` (the same message, without pymavlink's byte-wise
+framing), everything else by pymavlink.
 Counters: ``rx_datagrams``, ``rx_msgs``, ``rx_bad_crc``, ``rx_unknown_id``,
 ``rx_malformed`` (bad prefix, bad length, undecodable payload), ``rx_truncated``
 (a datagram ending inside a packet), ``rx_oversize`` (datagram above 64 KiB is
@@ -27,6 +30,8 @@ import time
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from sanm_companion.mavlink.fastpath import FastDecoder, pack, pack_message
 
 __all__ = ["LinkURL", "parse_url", "UdpEndpoint"]
 
@@ -77,6 +82,8 @@ class UdpEndpoint:
         url: link URL (see module docstring).
         sysid, compid: identity of outgoing messages.
         name: label used in statistics (``"api"``, ``"gcs"``).
+        ignored_ids: message ids the caller never reads the fields of: a good packet of
+            one comes back as ``fastpath.HeaderOnlyMessage`` (type, ids), not decoded.
 
     No I/O until :meth:`open`.
     """
@@ -84,12 +91,15 @@ class UdpEndpoint:
     COUNTERS = ("rx_datagrams", "rx_msgs", "rx_bad_crc", "rx_unknown_id", "rx_malformed",
                 "rx_truncated", "tx_msgs", "tx_errors", "peer_changes")
 
-    def __init__(self, url: str, sysid: int, compid: int, name: str):
+    def __init__(self, url: str, sysid: int, compid: int, name: str, ignored_ids=()):
         self.url = parse_url(url)
         self.name = name
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
+        # one good unsigned MAVLink 2 packet; the rest: pymavlink. Types the caller ignores
+        # (ignored_ids, not addressed ones) are checked and counted but not decoded.
+        self._fast = FastDecoder(header_only_ids=ignored_ids)
         self.sock: socket.socket | None = None
         self.peer: tuple[str, int] | None = None        # the configured udpout destination
         self.peers: dict[tuple[str, int], float] = {}   # address -> wall time last heard
@@ -137,6 +147,10 @@ class UdpEndpoint:
     def parse_datagram(self, data: bytes) -> list:
         """Parse one datagram into valid messages; everything else is counted and dropped."""
         self.stats["rx_datagrams"] += 1
+        m = self._fast.decode(data)
+        if m is not None:      # the message pymavlink would return (sanm_companion.mavlink.fastpath)
+            self.stats["rx_msgs"] += 1
+            return [m]
         rx = self._rx
         good = []
         try:
@@ -201,7 +215,21 @@ class UdpEndpoint:
 
     # ------------------------------------------------------------ send
     def send(self, msg) -> bool:
-        """Pack and send one message to every destination; False if there is none or all failed."""
+        """Pack and send one message to every destination; False if there is none or all failed.
+
+        The bytes are those of ``msg.pack(self.mav)`` (``fastpath.pack_message``).
+        """
+        return self._send(msg, None)
+
+    def send_fields(self, cls, fields) -> bool:
+        """:meth:`send` of ``cls(*fields)`` without building the message object.
+
+        Args:
+            cls: pymavlink message class; fields: its fields in declaration order.
+        """
+        return self._send(cls, fields)
+
+    def _send(self, msg_or_cls, fields) -> bool:
         if self.sock is None:
             return False
         now = time.monotonic()
@@ -210,7 +238,10 @@ class UdpEndpoint:
             self._dest_cache_t = now
         if not self._dest_cache:
             return False
-        buf = msg.pack(self.mav)
+        if fields is None:
+            buf = pack_message(self.mav, msg_or_cls)
+        else:
+            buf = pack(self.mav, msg_or_cls, fields)
         self.mav.seq = (self.mav.seq + 1) % 256
         ok = False
         for addr in self._dest_cache:
