@@ -90,14 +90,15 @@ def odometry_to_state(msg) -> VehicleState:
     x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
     p, qr, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
     q = np.asarray(msg.q, dtype=float)
+    qv = q.tolist()
     if not (_isfinite(x) and _isfinite(y) and _isfinite(z) and _isfinite(vx) and _isfinite(vy)
             and _isfinite(vz) and _isfinite(p) and _isfinite(qr) and _isfinite(r)
-            and all(map(_isfinite, q.tolist()))):
+            and all(map(_isfinite, qv))):
         raise CodecError("ODOMETRY has a non-finite field")
     n = float(np.sqrt(q @ q))
     if abs(n - 1.0) > 0.01:
         raise CodecError(f"ODOMETRY quaternion norm {n:.4f} is not 1")
-    R = quat_to_R(q)
+    R = _unit_quat_to_R(qv, n) if len(qv) == 4 else quat_to_R(q)
     v = np.array((vx, vy, vz), dtype=float)
     if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:
         v = R @ v
@@ -106,6 +107,18 @@ def odometry_to_state(msg) -> VehicleState:
                          "nor LOCAL_NED (1)")
     return VehicleState(t_s=msg.time_usec * 1e-6, x_ned_m=np.array((x, y, z), dtype=float), v_ned_m_s=v,
                         R=R, Omega_frd_rad_s=np.array((p, qr, r), dtype=float))
+
+
+def _unit_quat_to_R(q: list, n: float) -> np.ndarray:
+    """``so3.quat_to_R(q)`` for a finite ``[w, x, y, z]`` of norm ``n`` (= float(sqrt(q @ q)),
+    about 1): the same operations in the same order on plain floats, so the same matrix
+    bit for bit, without numpy scalar arithmetic (tests/app/test_fastpath.py)."""
+    w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
 
 
 def state_to_odometry(mav, state: VehicleState, *, velocity_frame: str = "body"):

@@ -190,15 +190,27 @@ ODOMETRY_CLASS = mavlink.MAVLink_odometry_message
 def odometry_fields(s: Snapshot) -> tuple:
     """The fields of :func:`encode_odometry`'s message in declaration order (``odometry_encode``
     arguments), for ``UdpEndpoint.send_fields(ODOMETRY_CLASS, ...)``."""
-    v_body = s.R.T @ s.v_ned_m_s
     cov = [math.nan] + [0.0] * 20
-    q = [float(c) for c in s.q_wxyz]
+    x, v, w = _floats3(s.x_ned_m), _floats3(s.R.T @ s.v_ned_m_s), _floats3(s.Omega_frd_rad_s)
+    q = _floats(s.q_wxyz)
     return (
         s.time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-        float(s.x_ned_m[0]), float(s.x_ned_m[1]), float(s.x_ned_m[2]), q,
-        float(v_body[0]), float(v_body[1]), float(v_body[2]),
-        float(s.Omega_frd_rad_s[0]), float(s.Omega_frd_rad_s[1]), float(s.Omega_frd_rad_s[2]),
+        x[0], x[1], x[2], q, v[0], v[1], v[2], w[0], w[1], w[2],
         cov, cov, 0, mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+
+
+def _floats(a) -> list:
+    """``[float(c) for c in a]``; one ``tolist()`` for a 1-D float array (the same floats)."""
+    if type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64:
+        return a.tolist()
+    return [float(c) for c in a]
+
+
+def _floats3(a) -> list:
+    """``[float(a[0]), float(a[1]), float(a[2])]`` (the first three, as ``float(a[i])`` reads them)."""
+    if type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64 and a.shape[0] == 3:
+        return a.tolist()
+    return [float(a[0]), float(a[1]), float(a[2])]
 
 
 def encode_local_position_ned(mav, s: Snapshot):

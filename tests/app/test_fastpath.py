@@ -318,3 +318,51 @@ def test_daemon_sanm_array_equals_layout_pack():
     values["e_x_m"], values["bogus"] = [1.0, 2.0, 3.0], 1.0
     with pytest.raises(KeyError):
         _pack_sanm(values)
+
+
+def test_odometry_rotation_equals_so3_quat_to_R():
+    """codec's float path for the ODOMETRY attitude against the control core's quat_to_R."""
+    from sanm_companion.core.so3 import quat_to_R
+    from sanm_companion.mavlink import codec
+
+    rng = np.random.default_rng(RNG_SEED + 6)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    nan21 = [math.nan] + [0.0] * 20
+    dec = fp.FastDecoder()
+    for i in range(3000):
+        q = rng.normal(size=4)
+        q = q / np.linalg.norm(q) * (1.0 + rng.uniform(-0.009, 0.009))  # within the 1 % check
+        if i % 10 == 0:
+            q = np.array([1.0, 0.0, 0.0, 0.0]) * (1.0 + rng.uniform(-0.009, 0.009))
+        q = np.array(q, dtype=np.float32).astype(float)  # what survives the wire
+        n = float(np.sqrt(q @ q))
+        assert codec._unit_quat_to_R(q.tolist(), n).tobytes() == quat_to_R(q).tobytes()
+        msg = dec.decode(mav.odometry_encode(1000 + i, 1, 12 if i % 2 else 1, 1.0, 2.0, 3.0, q.tolist(),
+                                             0.5, -0.2, 0.1, 0.0, 0.1, 0.2, nan21, nan21, 0, 1, 100).pack(mav))
+        st = codec.odometry_to_state(msg)
+        R = quat_to_R(np.asarray(msg.q, dtype=float))
+        v = np.array((msg.vx, msg.vy, msg.vz))
+        assert st.R.tobytes() == R.tobytes()
+        assert st.v_ned_m_s.tobytes() == ((R @ v) if i % 2 else v).tobytes()
+    with pytest.raises(codec.CodecError):
+        codec.odometry_to_state(dec.decode(mav.odometry_encode(1, 1, 12, 0.0, 0.0, 0.0, [0.9, 0.0, 0.0, 0.0],
+                                                              0, 0, 0, 0, 0, 0, nan21, nan21, 0, 1, 100).pack(mav)))
+
+
+def test_bridge_odometry_fields_match_the_elementwise_conversion():
+    from sim_bridge.link import codec as bcodec
+
+    rng = np.random.default_rng(RNG_SEED + 8)
+    for i in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        x, v, w = rng.normal(size=3) * 10, rng.normal(size=3), rng.normal(size=3)
+        snap = bcodec.Snapshot(i * 0.004, x, v, q, R, w, np.zeros(3), np.zeros(3), np.zeros(4))
+        vb = R.T @ v
+        expected = (snap.time_usec, 1, 12, float(x[0]), float(x[1]), float(x[2]), [float(c) for c in q],
+                    float(vb[0]), float(vb[1]), float(vb[2]), float(w[0]), float(w[1]), float(w[2]))
+        got = bcodec.odometry_fields(snap)
+        assert repr(got[:13]) == repr(expected)
+        as_lists = bcodec.Snapshot(i * 0.004, list(x), v, tuple(q), R, list(w), np.zeros(3), np.zeros(3), np.zeros(4))
+        assert repr(bcodec.odometry_fields(as_lists)) == repr(got)
