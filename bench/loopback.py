@@ -3,6 +3,7 @@
     python bench/loopback.py                 # both measurements, figure8_wind, SANM
     python bench/loopback.py --only lockstep
     python bench/loopback.py --only realtime --seconds 10
+    python bench/loopback.py --only lockstep --pin 1    # both processes on CPU 1 (diagnostic)
 
 1. **Lockstep throughput**: ``sim-bridge --lockstep`` and ``sanm-companion fly`` fly the
    whole mission; every control tick is one ODOMETRY out of the bridge, one SANM step,
@@ -20,6 +21,10 @@
    ``t(setpoint datagram) - t(ODOMETRY datagram)`` for the same ``time_usec``: from the
    state leaving the bridge to its setpoint arriving back at the bridge's socket,
    measured by neither process. Target p99 <= 2 ms.
+
+``--pin CPU`` runs both processes on that one CPU (``sched_setaffinity``), a diagnostic:
+in lockstep the two processes alternate, and on some virtual machines a wake-up across
+CPUs (waking an idle virtual CPU) costs more than the parallelism it buys.
 
 No pass/fail: it prints the figures (one line each) and the command lines used.
 """
@@ -55,7 +60,7 @@ SO_TIMESTAMPNS = 35
 PACKET_OUTGOING = 4
 
 
-def _start(scenario: str, tmp: Path, lockstep: bool, extra_fly=()):
+def _start(scenario: str, tmp: Path, lockstep: bool, extra_fly=(), pin=None):
     api, gcs = free_udp_port(), free_udp_port()
     fly = [sys.executable, "-c", FLY, "fly", "--connect", f"udpin:127.0.0.1:{api}", "--mission", scenario,
            "--log", str(tmp / "fly.tlog"), *extra_fly]
@@ -63,9 +68,10 @@ def _start(scenario: str, tmp: Path, lockstep: bool, extra_fly=()):
               "--api-url", f"udpout:127.0.0.1:{api}", "--gcs-url", f"udpout:127.0.0.1:{gcs}"]
     if lockstep:
         bridge.append("--lockstep")
-    d = subprocess.Popen(fly, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    pre = None if pin is None else (lambda: os.sched_setaffinity(0, {pin}))
+    d = subprocess.Popen(fly, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=pre)
     time.sleep(0.3)
-    b = subprocess.Popen(bridge, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    b = subprocess.Popen(bridge, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=pre)
     return api, d, b, fly, bridge
 
 
@@ -80,14 +86,14 @@ def _kill(*procs):
                 p.wait(timeout=5)
 
 
-def lockstep(scenario: str) -> None:
+def lockstep(scenario: str, pin=None) -> None:
     from pymavlink import mavutil
 
     from sanm_companion.mavlink import layout
 
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
-        api, d, b, fly, bridge = _start(scenario, tmp, lockstep=True)
+        api, d, b, fly, bridge = _start(scenario, tmp, lockstep=True, pin=pin)
         try:
             d.wait(timeout=300)
         finally:
@@ -103,7 +109,8 @@ def lockstep(scenario: str) -> None:
         r.close()
     n = len(stamps) - 1
     wall = stamps[-1] - stamps[0]
-    print(f"lockstep: {n} control ticks through MAVLink in {wall:.2f} s wall = {n / wall:.0f} ticks/s "
+    where = "" if pin is None else f" (both processes on CPU {pin})"
+    print(f"lockstep{where}: {n} control ticks through MAVLink in {wall:.2f} s wall = {n / wall:.0f} ticks/s "
           f"({n / wall / 250:.1f}x real time at 250 Hz; target >= 2500/s); daemon exit {d.returncode}")
     print("  daemon: sanm-companion " + " ".join(fly[3:]))
     print("  bridge: sim-bridge " + " ".join(bridge[3:]))
@@ -119,7 +126,7 @@ def _mavlink_msgid_time(payload: bytes):
     return msgid, struct.unpack_from("<Q", body, 0)[0]
 
 
-def realtime(scenario: str, seconds: float) -> None:
+def realtime(scenario: str, seconds: float, pin=None) -> None:
     try:
         sniff = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.ntohs(0x0003))
     except PermissionError:
@@ -132,7 +139,7 @@ def realtime(scenario: str, seconds: float) -> None:
     lat_ns: list[int] = []
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
-        api, d, b, fly, bridge = _start(scenario, tmp, lockstep=False)
+        api, d, b, fly, bridge = _start(scenario, tmp, lockstep=False, pin=pin)
         os.set_blocking(d.stderr.fileno(), False)
         started = None
         buf = ""
@@ -195,12 +202,16 @@ def main() -> int:
     ap.add_argument("--scenario", default="figure8_wind")
     ap.add_argument("--only", choices=("lockstep", "realtime"), default=None)
     ap.add_argument("--seconds", type=float, default=10.0, help="real-time capture length (10 s)")
+    ap.add_argument("--pin", type=int, default=None, metavar="CPU",
+                    help="run both processes on this one CPU (diagnostic; default: the scheduler decides)")
     a = ap.parse_args()
+    if a.pin is not None and a.pin not in os.sched_getaffinity(0):
+        ap.error(f"--pin {a.pin}: CPU not available (have {sorted(os.sched_getaffinity(0))})")
     scenario = str(resolve_config(a.scenario, "scenarios"))
     if a.only in (None, "lockstep"):
-        lockstep(scenario)
+        lockstep(scenario, a.pin)
     if a.only in (None, "realtime"):
-        realtime(scenario, a.seconds)
+        realtime(scenario, a.seconds, a.pin)
     return 0
 
 
