@@ -1,4 +1,5 @@
-"""Tracking metrics: position RMSE and maximum, attitude RMSE, saturation share, per phase.
+"""Tracking metrics: position RMSE and maximum, attitude RMSE, saturation share, per phase;
+and `json_safe`, which makes any of these results JSON-ready.
 
 One implementation shared by the in-process sim (``sanm-companion sim``), the log
 tools and the evaluation suite, so a number means the same thing everywhere.
@@ -26,7 +27,7 @@ from typing import Mapping
 import numpy as np
 
 __all__ = [
-    "TrackingMetrics", "attitude_angle_rad", "tracking_metrics", "metrics_per_phase",
+    "TrackingMetrics", "attitude_angle_rad", "tracking_metrics", "metrics_per_phase", "json_safe",
 ]
 
 
@@ -171,3 +172,18 @@ def metrics_per_phase(phase: np.ndarray, t_s: np.ndarray, e_x_m: np.ndarray,
         out[name] = tracking_metrics(t_s, e_x_m, att_err_rad, saturated, t_from_s=t_from_s,
                                      mask=p == code)
     return out
+
+
+def json_safe(x):
+    """A results structure made JSON-ready: NaN and infinities become None, numpy scalars
+    Python numbers, tuples lists, dict keys strings (so ``json.dumps(...,
+    allow_nan=False)`` accepts it)."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

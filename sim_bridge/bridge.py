@@ -27,7 +27,6 @@ everything else is scheduled in simulation time and stamped with it.
 from __future__ import annotations
 
 import math
-import os
 import select
 import sys
 import time
@@ -37,7 +36,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sanm_companion.core.so3 import R_to_quat, hat, quat_to_R
+from sanm_companion.core.so3 import R_to_quat, hat
 from sanm_companion.core.types import VehicleState
 from sim_bridge.autopilot.actuators import ActuatorMapper
 from sim_bridge.autopilot.battery import Battery

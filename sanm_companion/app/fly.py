@@ -46,6 +46,7 @@ from sanm_companion.core.errors import ControlInputError, ControlOutputError
 from sanm_companion.core.so3 import psi_R
 from sanm_companion.mavlink import layout
 from sanm_companion.mavlink.layout import PHASE_CODES
+from sanm_companion.metrics import json_safe
 
 # pymavlink (sanm_companion.mavlink.codec) is imported by FlyDaemon.open(), not here, so
 # that building the command line stays light; the hot path uses this module reference.
@@ -64,41 +65,9 @@ def _import_codec():
         codec, _fast_pack = _codec, pack
     return codec
 
+
 __all__ = ["FlyOptions", "FlyDaemon", "add_arguments", "run", "options_from_args",
            "DEFAULT_CONNECT", "DEFAULT_MISSION"]
-
-_SANM_SLOTS = tuple((name, n) for name, n, _ in layout.SANM_FIELDS)
-_SANM_PAD = [0.0] * (layout.DEBUG_ARRAY_LEN - sum(n for _, n in _SANM_SLOTS))
-
-
-def _pack_sanm(values: dict) -> list:
-    """``layout.pack(SANM_ARRAY_ID, values)`` (the same list), built in slot order.
-
-    The per-step case, every field present, is concatenated directly; anything else
-    (a field missing, unknown or of the wrong length) goes to ``layout.pack``, which
-    fills the gaps or raises.
-    """
-    if len(values) != len(_SANM_SLOTS):
-        return layout.pack(layout.SANM_ARRAY_ID, values)
-    data = []
-    for name, n in _SANM_SLOTS:
-        v = values.get(name)
-        if isinstance(v, np.ndarray):
-            flat = v.ravel().tolist()
-        elif isinstance(v, (list, tuple)):
-            flat = [float(x) for x in v]
-        elif v is None:
-            return layout.pack(layout.SANM_ARRAY_ID, values)
-        else:
-            data.append(float(v))
-            if n != 1:
-                return layout.pack(layout.SANM_ARRAY_ID, values)
-            continue
-        if len(flat) != n:
-            return layout.pack(layout.SANM_ARRAY_ID, values)
-        data += flat
-    return data + _SANM_PAD
-
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14540"
 DEFAULT_MISSION = "figure8_wind"
@@ -583,7 +552,7 @@ class FlyDaemon:
             values["motor_cmd"] = out.motor_cmd
         t_us = int(round(state.t_s * 1e6))
         fields = codec.debug_float_array_fields(t_us, layout.SANM_ARRAY_NAME, layout.SANM_ARRAY_ID,
-                                                _pack_sanm(values))
+                                                layout.pack(layout.SANM_ARRAY_ID, values))
         self.link.send_packet(_fast_pack(self.link.mav, codec.DEBUG_FLOAT_ARRAY_CLASS, fields))
         # low-rate NAMED_VALUE_FLOAT for ground stations (vehicle time)
         self._recent.append((state.t_s, bool(out.saturated)))
@@ -647,17 +616,7 @@ class FlyDaemon:
         if self._last_est is not None:   # the estimates acting in the last step flown
             out["estimates"] = {k: np.atleast_1d(np.asarray(v, float)).tolist()
                                 for k, v in self._last_est.items()}
-        return _json_safe(out)
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+        return json_safe(out)
 
 
 def _default_factory(name: str, mission):
@@ -669,7 +628,8 @@ def _default_factory(name: str, mission):
 def _bounded(traj, duration_s: float):
     """The trajectory flown for ``duration_s`` then brought to rest.
 
-    A pattern given without its own ``duration_s`` (unbounded) but with ``ramp_s > 0``
+    A hover is held for ``duration_s``. A pattern given without its own ``duration_s``
+    (unbounded) but with ``ramp_s > 0``
     gets ``duration_s + ramp_s``, so it is identical to the unbounded one for the first
     ``duration_s`` seconds (what ``sanm-companion sim`` flies and scores) and then slows
     to rest over ``ramp_s``; the landing starts from there.
@@ -677,10 +637,12 @@ def _bounded(traj, duration_s: float):
     d = float(getattr(traj, "duration_s", math.inf))
     if math.isfinite(d):
         return traj
+    from sanm_companion.core.trajectory import Hover
+
+    if isinstance(traj, Hover):   # always at rest: hold it for duration_s
+        return dataclasses.replace(traj, duration_s=float(duration_s))
     ramp = float(getattr(traj, "ramp_s", 0.0) or 0.0)
     if ramp <= 0.0:
-        from sanm_companion.core.trajectory import Hover
-
         raise ValueError("the mission's trajectory is unbounded and has no ramp_s to stop with; "
                          "give [trajectory] duration_s or ramp_s")
     return dataclasses.replace(traj, duration_s=float(duration_s) + ramp)

@@ -28,12 +28,11 @@ import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sanm_companion.metrics import TrackingMetrics, attitude_angle_rad, tracking_metrics
+from sanm_companion.metrics import TrackingMetrics, attitude_angle_rad, json_safe, tracking_metrics
 
 __all__ = ["SimResult", "run_scenario", "DIVERGE_POS_ERR_M", "DIVERGE_ATT_HOLD_S"]
 
@@ -114,17 +113,7 @@ class SimResult:
             "settle_s": self.settle_s, "estimates": self.estimates, "truth": self.truth,
             "log_path": self.log_path, "log_counts": dict(self.log_counts),
         }
-        return _json_safe(d)
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+        return json_safe(d)
 
 
 def run_scenario(scenario, controller_name: str | None = None, log_path: str | os.PathLike | None = None,

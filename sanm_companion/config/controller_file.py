@@ -52,13 +52,13 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from sanm_companion.config.paths import resolve_config
-from sanm_companion.config.validate import ConfigError, Table
+from sanm_companion.config.validate import Table
 
 __all__ = [
     "ControllerConfig", "SanmConfig", "NetworkConfig", "SliceMask", "IntegralConfig",

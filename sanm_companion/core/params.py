@@ -9,7 +9,7 @@ Frames: body FRD (x forward, y right, z down). Units: SI.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 

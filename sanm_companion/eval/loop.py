@@ -92,15 +92,16 @@ def fly_recorded(scenario, law: str, cfg, *, duration_s: float | None = None, no
     from sanm_companion.core.controller import make_controller
 
     rng = np.random.default_rng(noise_seed)
-    measure = None
-    if noise is not None and noise.any:
-        def measure(meas):
-            return replace(
-                meas,
-                x_ned_m=meas.x_ned_m + noise.position_m * rng.standard_normal(3),
-                v_ned_m_s=meas.v_ned_m_s + noise.velocity_m_s * rng.standard_normal(3),
-                R=meas.R @ rotation_exp(noise.attitude_rad * rng.standard_normal(3)),
-                Omega_frd_rad_s=meas.Omega_frd_rad_s + noise.rate_rad_s * rng.standard_normal(3))
+
+    def noisy(meas):
+        return replace(
+            meas,
+            x_ned_m=meas.x_ned_m + noise.position_m * rng.standard_normal(3),
+            v_ned_m_s=meas.v_ned_m_s + noise.velocity_m_s * rng.standard_normal(3),
+            R=meas.R @ rotation_exp(noise.attitude_rad * rng.standard_normal(3)),
+            Omega_frd_rad_s=meas.Omega_frd_rad_s + noise.rate_rad_s * rng.standard_normal(3))
+
+    measure = noisy if noise is not None and noise.any else None
 
     # the same controller object run_scenario builds, to read its estimates
     ctrl = make_controller(law, cfg, scenario.nominal, J_known=scenario.J_known)

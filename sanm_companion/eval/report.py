@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sanm_companion.metrics import json_safe
 
 __all__ = ["summarize", "write_json", "write_markdown", "write_charts", "write_all",
            "TARGET_RATIO_GEOMETRIC", "TARGET_RATIO_GEOMETRIC_INTEGRAL"]
@@ -184,18 +185,6 @@ def summarize(suite, results: list[dict]) -> dict:
     }
 
 
-def _clean(x):
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def suite_info(suite) -> dict:
     """The suite as a JSON-ready dict."""
     info = {"name": suite.name, "description": suite.description, "path": str(suite.path),
@@ -214,7 +203,7 @@ def suite_info(suite) -> dict:
 def write_json(path: Path, suite, results: list[dict], summary: dict, meta: dict) -> None:
     """Write ``results.json``."""
     doc = {"suite": suite_info(suite), "meta": meta, "summary": summary, "runs": results}
-    Path(path).write_text(json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+    Path(path).write_text(json.dumps(json_safe(doc), indent=1, allow_nan=False) + "\n")
 
 
 def _f(x, fmt=".4f") -> str:

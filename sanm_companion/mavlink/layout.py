@@ -103,6 +103,7 @@ _TEMPLATE = {
     aid: tuple(math.nan if k < length else 0.0 for k in range(DEBUG_ARRAY_LEN))
     for aid, length in ((SANM_ARRAY_ID, SANM_LEN), (TRUTH_ARRAY_ID, TRUTH_LEN))
 }
+_PAD = {SANM_ARRAY_ID: [0.0] * (DEBUG_ARRAY_LEN - SANM_LEN), TRUTH_ARRAY_ID: [0.0] * (DEBUG_ARRAY_LEN - TRUTH_LEN)}
 
 
 def _layout(array_id: int):
@@ -116,25 +117,39 @@ def _layout(array_id: int):
 def pack(array_id: int, values: Mapping[str, float | Sequence[float] | np.ndarray]) -> list[float]:
     """Fill a 58-float list from named values; missing fields are NaN, unused slots 0.
 
-    Runs every control step: plain Python on small sequences (no numpy per field).
+    Runs every control step: plain Python on small sequences (no numpy per field). When
+    every field is given (the per-step case) the list is concatenated in slot order.
     """
     off = _layout(array_id)
+    if len(values) == len(off):
+        data: list[float] = []
+        for name, (k, n) in off.items():
+            if name not in values:
+                break
+            flat = _flat(name, values[name], n)
+            data += flat
+        else:
+            return data + _PAD[array_id]
     data = list(_TEMPLATE[array_id])
     for name, v in values.items():
         slot = off.get(name)
         if slot is None:
             raise KeyError(f"field {name!r} is not in DEBUG_FLOAT_ARRAY {array_id}")
         k, n = slot
-        if isinstance(v, np.ndarray):
-            flat = v.ravel().tolist()
-        elif isinstance(v, (list, tuple)):
-            flat = [float(x) for x in v]
-        else:
-            flat = [float(v)]
-        if len(flat) != n:
-            raise ValueError(f"field {name!r} needs {n} values, got {len(flat)}")
-        data[k:k + n] = flat
+        data[k:k + n] = _flat(name, v, n)
     return data
+
+
+def _flat(name: str, v, n: int) -> list[float]:
+    if isinstance(v, np.ndarray):
+        flat = v.ravel().tolist()
+    elif isinstance(v, (list, tuple)):
+        flat = [float(x) for x in v]
+    else:
+        flat = [float(v)]
+    if len(flat) != n:
+        raise ValueError(f"field {name!r} needs {n} values, got {len(flat)}")
+    return flat
 
 
 def unpack(array_id: int, data: Sequence[float]) -> dict[str, np.ndarray | float]:

@@ -24,7 +24,7 @@ import errno
 import os
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 os.environ.setdefault("MAVLINK20", "1")

@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from sim_bridge.autopilot.modes import FlightMode, describe_main_sub, mode_from_main_sub
-from sim_bridge.autopilot.params import OBL_ACT_HOLD, OBL_ACT_LAND, ParamStore
+from sim_bridge.autopilot.params import OBL_ACT_HOLD, ParamStore
 
 __all__ = [
     "Observation", "StatusText", "OutputSource", "LandDetector", "Commander",

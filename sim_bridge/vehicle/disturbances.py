@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sanm_companion.config.validate import ConfigError, Table
+from sanm_companion.config.validate import Table
 from sanm_companion.core.params import VehicleParams
 
 __all__ = [

@@ -295,31 +295,6 @@ def test_header_only_for_ignored_types():
         fp.FastDecoder(header_only_ids=[mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET])
 
 
-def test_daemon_sanm_array_equals_layout_pack():
-    from sanm_companion.app.fly import _pack_sanm
-    from sanm_companion.mavlink import layout
-
-    rng = np.random.default_rng(RNG_SEED + 5)
-    for trial in range(200):
-        values = {}
-        for name, n, _ in layout.SANM_FIELDS:
-            v = rng.normal(size=n)
-            kind = trial % 4
-            values[name] = (float(v[0]) if n == 1 and kind != 3 else
-                            v if kind in (0, 3) else v.tolist() if kind == 1 else tuple(v.tolist()))
-        if trial % 5 == 0:
-            del values["motor_cmd"]          # not a quad: layout's NaN stays
-        got, ref = _pack_sanm(values), layout.pack(layout.SANM_ARRAY_ID, values)
-        assert len(got) == layout.DEBUG_ARRAY_LEN
-        assert struct.pack("<58d", *got) == struct.pack("<58d", *ref)
-    values["e_x_m"] = [1.0, 2.0]
-    with pytest.raises(ValueError):
-        _pack_sanm(values)
-    values["e_x_m"], values["bogus"] = [1.0, 2.0, 3.0], 1.0
-    with pytest.raises(KeyError):
-        _pack_sanm(values)
-
-
 def test_odometry_rotation_equals_so3_quat_to_R():
     """codec's float path for the ODOMETRY attitude against the control core's quat_to_R."""
     from sanm_companion.core.so3 import quat_to_R
