@@ -536,20 +536,8 @@ class FlyDaemon:
         phase_code = PHASE_CODES.get(sub, PHASE_CODES["land"] if sub == "hold" else PHASE_CODES["trajectory"])
         if stale:
             phase_code = PHASE_CODES["fallback"]
-        values = {
-            "t_s": state.t_s, "x_d_ned_m": ref.x_ned_m, "v_d_ned_m_s": ref.v_ned_m_s,
-            "e_x_m": out.e_x_m, "e_v_m_s": out.e_v_m_s, "e_R": out.e_R,
-            "e_Omega_rad_s": out.e_Omega_rad_s,
-            "m_bar_kg": est["m_bar_kg"], "J_bar_kg_m2": est["J_bar_kg_m2"],
-            "phi_x_bar_m_s2": est["phi_x_bar_m_s2"], "phi_R_bar_rad_s2": est["phi_R_bar_rad_s2"],
-            "F_d_ned_N": out.F_d_ned_N, "M_d_frd_Nm": out.M_d_frd_Nm, "f_d_N": out.f_d_N,
-            "f_achieved_N": out.f_achieved_N, "M_achieved_frd_Nm": out.M_achieved_frd_Nm,
-            "saturated": 1.0 if out.saturated else 0.0,
-            "controller": float(layout.CONTROLLER_CODES[controller_name]),
-            "phase": float(phase_code), "dt_s": dt, "psi_R": psi_R(state.R, out.R_c),
-        }
-        if len(out.motor_cmd) == 4:
-            values["motor_cmd"] = out.motor_cmd
+        values = layout.sanm_values(state.t_s, ref, out, est, layout.CONTROLLER_CODES[controller_name],
+                                    phase_code, dt, psi_R(state.R, out.R_c))
         t_us = int(round(state.t_s * 1e6))
         fields = codec.debug_float_array_fields(t_us, layout.SANM_ARRAY_NAME, layout.SANM_ARRAY_ID,
                                                 layout.pack(layout.SANM_ARRAY_ID, values))

@@ -332,22 +332,11 @@ class _TlogSink:
         }), stamp)
         self._w("SET_ACTUATOR_CONTROL_TARGET", p.actuator_controls(meas.t_s, out.motor_cmd), stamp)
         from sanm_companion.core.so3 import psi_R
+        from sanm_companion.mavlink.layout import sanm_values
 
         dt = math.nan if self._t_prev is None else meas.t_s - self._t_prev
         self._t_prev = meas.t_s
-        values = {
-            "t_s": meas.t_s, "x_d_ned_m": ref.x_ned_m, "v_d_ned_m_s": ref.v_ned_m_s,
-            "e_x_m": out.e_x_m, "e_v_m_s": out.e_v_m_s, "e_R": out.e_R,
-            "e_Omega_rad_s": out.e_Omega_rad_s,
-            "m_bar_kg": est["m_bar_kg"], "J_bar_kg_m2": est["J_bar_kg_m2"],
-            "phi_x_bar_m_s2": est["phi_x_bar_m_s2"], "phi_R_bar_rad_s2": est["phi_R_bar_rad_s2"],
-            "F_d_ned_N": out.F_d_ned_N, "M_d_frd_Nm": out.M_d_frd_Nm, "f_d_N": out.f_d_N,
-            "f_achieved_N": out.f_achieved_N, "M_achieved_frd_Nm": out.M_achieved_frd_Nm,
-            "saturated": 1.0 if out.saturated else 0.0, "controller": self.code,
-            "phase": float(phase), "dt_s": dt, "psi_R": psi_R(meas.R, out.R_c),
-        }
-        if self.n_rotors == 4:
-            values["motor_cmd"] = out.motor_cmd
+        values = sanm_values(meas.t_s, ref, out, est, self.code, phase, dt, psi_R(meas.R, out.R_c))
         self._w("SANM", p.sanm(meas.t_s, values), stamp)
 
     def close(self):

@@ -23,7 +23,7 @@ import numpy as np
 __all__ = [
     "SANM_ARRAY_ID", "SANM_ARRAY_NAME", "TRUTH_ARRAY_ID", "TRUTH_ARRAY_NAME",
     "SANM_FIELDS", "TRUTH_FIELDS", "CONTROLLER_CODES", "PHASE_CODES", "NAMED_VALUES",
-    "pack", "unpack", "DEBUG_ARRAY_LEN",
+    "pack", "unpack", "DEBUG_ARRAY_LEN", "sanm_values",
 ]
 
 DEBUG_ARRAY_LEN = 58
@@ -150,6 +150,35 @@ def _flat(name: str, v, n: int) -> list[float]:
     if len(flat) != n:
         raise ValueError(f"field {name!r} needs {n} values, got {len(flat)}")
     return flat
+
+
+def sanm_values(t_s: float, ref, out, est: Mapping, controller_code: int, phase_code: int,
+                dt_s: float, psi_R: float) -> dict:
+    """The SANM array's fields for one controller step (what the daemon and the sim log write).
+
+    Args:
+        t_s: vehicle time of the state the step used, s.
+        ref: the step's TrajectorySample; out: its ControlOutput.
+        est: ``controller.estimates(state, out)``.
+        controller_code: :data:`CONTROLLER_CODES` value; phase_code: :data:`PHASE_CODES` value.
+        dt_s: time since the previous step, s (NaN on the first).
+        psi_R: attitude configuration error of the step.
+    The motor commands go in only for four rotors (the array has four slots).
+    """
+    values = {
+        "t_s": t_s, "x_d_ned_m": ref.x_ned_m, "v_d_ned_m_s": ref.v_ned_m_s,
+        "e_x_m": out.e_x_m, "e_v_m_s": out.e_v_m_s, "e_R": out.e_R,
+        "e_Omega_rad_s": out.e_Omega_rad_s,
+        "m_bar_kg": est["m_bar_kg"], "J_bar_kg_m2": est["J_bar_kg_m2"],
+        "phi_x_bar_m_s2": est["phi_x_bar_m_s2"], "phi_R_bar_rad_s2": est["phi_R_bar_rad_s2"],
+        "F_d_ned_N": out.F_d_ned_N, "M_d_frd_Nm": out.M_d_frd_Nm, "f_d_N": out.f_d_N,
+        "f_achieved_N": out.f_achieved_N, "M_achieved_frd_Nm": out.M_achieved_frd_Nm,
+        "saturated": 1.0 if out.saturated else 0.0, "controller": float(controller_code),
+        "phase": float(phase_code), "dt_s": dt_s, "psi_R": psi_R,
+    }
+    if len(out.motor_cmd) == 4:
+        values["motor_cmd"] = out.motor_cmd
+    return values
 
 
 def unpack(array_id: int, data: Sequence[float]) -> dict[str, np.ndarray | float]:
