@@ -55,6 +55,14 @@ def t_us(t_s: float) -> int:
     return int(round(float(t_s) * 1e6))
 
 
+def _pack(mav, msg) -> bytes:
+    """``msg`` packed with ``mav``'s ids and sequence number, which then moves on (as
+    ``MAVLink.send`` does)."""
+    buf = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return buf
+
+
 class TelemetryPacker:
     """Packs messages from the vehicle (1/1) and the companion (1/191) identities.
 
@@ -85,7 +93,7 @@ class TelemetryPacker:
         msg = self.vehicle.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
                                             base, (int(main_mode) << 16) | (int(sub_mode) << 24),
                                             status)
-        return msg.pack(self.vehicle)
+        return _pack(self.vehicle, msg)
 
     def odometry(self, t_s: float, x_ned_m: np.ndarray, v_ned_m_s: np.ndarray, R: np.ndarray,
                  Omega_frd_rad_s: np.ndarray) -> bytes:
@@ -101,7 +109,7 @@ class TelemetryPacker:
             float(x[0]), float(x[1]), float(x[2]), [float(c) for c in q],
             float(v_b[0]), float(v_b[1]), float(v_b[2]), float(w[0]), float(w[1]), float(w[2]),
             _NAN_COV, _NAN_COV, 0, mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
-        return msg.pack(self.vehicle)
+        return _pack(self.vehicle, msg)
 
     def attitude_quaternion(self, t_s: float, R: np.ndarray, Omega_frd_rad_s: np.ndarray) -> bytes:
         """ATTITUDE_QUATERNION: ``time_boot_ms = round(t_s 1e3)``, q body FRD -> NED, rates FRD rad/s."""
@@ -110,14 +118,14 @@ class TelemetryPacker:
         msg = self.vehicle.attitude_quaternion_encode(
             int(round(float(t_s) * 1e3)) & 0xFFFFFFFF, float(q[0]), float(q[1]), float(q[2]),
             float(q[3]), float(w[0]), float(w[1]), float(w[2]))
-        return msg.pack(self.vehicle)
+        return _pack(self.vehicle, msg)
 
     def truth(self, t_s: float, values: Mapping[str, float | Sequence[float] | np.ndarray]) -> bytes:
         """DEBUG_FLOAT_ARRAY ``"TRUTH"`` from the vehicle identity (fields: ``layout.TRUTH_FIELDS``)."""
         data = layout.pack(layout.TRUTH_ARRAY_ID, values)
         msg = self.vehicle.debug_float_array_encode(t_us(t_s), layout.TRUTH_ARRAY_NAME.encode(),
                                                     layout.TRUTH_ARRAY_ID, data)
-        return msg.pack(self.vehicle)
+        return _pack(self.vehicle, msg)
 
     # ------------------------------------------------------------ companion side
     def companion_heartbeat(self) -> bytes:
@@ -125,7 +133,7 @@ class TelemetryPacker:
         msg = self.companion.heartbeat_encode(mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                                               mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
                                               mavlink2.MAV_STATE_ACTIVE)
-        return msg.pack(self.companion)
+        return _pack(self.companion, msg)
 
     def actuator_controls(self, t_s: float, motor_cmd: np.ndarray) -> bytes:
         """SET_ACTUATOR_CONTROL_TARGET group 0 to 1/1: ``controls[i] = u_i`` in [0, 1], (n <= 8,).
@@ -142,14 +150,14 @@ class TelemetryPacker:
         controls[:u.size] = np.clip(u, 0.0, 1.0).tolist()
         msg = self.companion.set_actuator_control_target_encode(
             t_us(t_s), ACTUATOR_GROUP, self.sysid, self.vehicle_compid, controls)
-        return msg.pack(self.companion)
+        return _pack(self.companion, msg)
 
     def sanm(self, t_s: float, values: Mapping[str, float | Sequence[float] | np.ndarray]) -> bytes:
         """DEBUG_FLOAT_ARRAY ``"SANM"`` from the companion (fields: ``layout.SANM_FIELDS``)."""
         data = layout.pack(layout.SANM_ARRAY_ID, values)
         msg = self.companion.debug_float_array_encode(t_us(t_s), layout.SANM_ARRAY_NAME.encode(),
                                                       layout.SANM_ARRAY_ID, data)
-        return msg.pack(self.companion)
+        return _pack(self.companion, msg)
 
 
 def odometry_to_si(msg) -> dict[str, np.ndarray | float]:

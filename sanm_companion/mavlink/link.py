@@ -171,10 +171,13 @@ class MavlinkLink:
     def send_packet(self, packet: bytes) -> bool:
         """Send one packed MAVLink packet (built with :attr:`mav`); False if not sent.
 
-        A packet is logged to the tlog only when it went out.
+        A packet is logged to the tlog only when it went out. The encoder's sequence number
+        moves on for every packet handed in (pymavlink's ``pack`` leaves it to the sender),
+        so receivers can count lost packets.
         """
         if self._sock is None:
             raise LinkError("link is not open")
+        self.mav.seq = (self.mav.seq + 1) % 256
         if self.peer is None:
             self.counters.tx_no_peer += 1
             return False
