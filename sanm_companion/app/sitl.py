@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for sim-bridge (repeatable)")
 
 
-def _stop(proc: subprocess.Popen, sig: int, grace_s: float) -> int:
+def stop_process(proc: subprocess.Popen, sig: int, grace_s: float) -> int:
     """Send ``sig``, wait ``grace_s``, then SIGKILL; returns the exit code (negative: signal)."""
     if proc.poll() is None:
         try:
@@ -142,22 +142,22 @@ def launch(scenario: str, out_dir: Path, controller: str | None = None, lockstep
                 daemon.send_signal(signal.SIGINT)
             if time.monotonic() - t0 > timeout_s:
                 result["timed_out"] = True
-                _stop(daemon, signal.SIGINT, 20.0)
+                stop_process(daemon, signal.SIGINT, 20.0)
                 break
             if bridge.poll() is not None:  # the vehicle went away: the daemon will notice (exit 3)
                 try:
                     daemon.wait(timeout=10.0)
                 except subprocess.TimeoutExpired:
-                    _stop(daemon, signal.SIGINT, 10.0)
+                    stop_process(daemon, signal.SIGINT, 10.0)
                 break
             time.sleep(0.05)
         result["daemon_code"] = daemon.wait(timeout=30.0)
     finally:
         if daemon is not None and daemon.poll() is None:
-            _stop(daemon, signal.SIGTERM, 5.0)
+            stop_process(daemon, signal.SIGTERM, 5.0)
         if bridge is not None:
             was_running = bridge.poll() is None
-            code = _stop(bridge, signal.SIGINT, 10.0)
+            code = stop_process(bridge, signal.SIGINT, 10.0)
             result["bridge_killed"] = was_running and code == -signal.SIGKILL
             result["bridge_code"] = code
         blog.close()

@@ -41,8 +41,6 @@ from sanm_companion.mavlink import layout
 
 __all__ = ["summarize", "format_summary", "px4_mode_name", "attitude_angle_from_psi_rad"]
 
-_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
 _SEVERITY = ["EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG"]
 _MAV_AUTOPILOT_INVALID = 8
 _MAV_AUTOPILOT_PX4 = 12
@@ -56,13 +54,9 @@ TRUTH_KEY = "DEBUG_FLOAT_ARRAY.TRUTH"
 
 def px4_mode_name(custom_mode: int) -> str:
     """PX4 custom_mode word -> ``"OFFBOARD"``, ``"AUTO.LAND"``, or ``"mode(main,sub)"``."""
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    name = _MAIN.get(main)
-    if name is None:
-        return f"mode({main},{sub})"
-    if name == "AUTO":
-        return f"AUTO.{_SUB.get(sub, sub)}"
-    return name
+    from sanm_companion.mavlink.codec import px4_mode_name as name_of
+
+    return name_of((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
 
 
 def attitude_angle_from_psi_rad(psi_R: np.ndarray) -> np.ndarray:

@@ -117,16 +117,11 @@ class Loopback:
 
     def stop_bridge(self, timeout: float = 10.0) -> int:
         """SIGINT the bridge and wait (SIGKILL after ``timeout``); its exit code."""
-        b = self.bridge
-        if b.poll() is None:
-            b.send_signal(signal.SIGCONT)
-            b.send_signal(signal.SIGINT)
-            try:
-                b.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                b.kill()
-                b.wait(timeout=5)
-        return b.returncode
+        from sanm_companion.app.sitl import stop_process
+
+        if self.bridge.poll() is None:
+            self.bridge.send_signal(signal.SIGCONT)   # it may be paused (SIGSTOP) by a test
+        return stop_process(self.bridge, signal.SIGINT, timeout)
 
     def close(self) -> None:
         for p in (self.daemon, self.bridge):

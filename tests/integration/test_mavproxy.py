@@ -32,6 +32,8 @@ from pathlib import Path
 
 import pytest
 
+from sanm_companion.app.sitl import stop_process
+
 pytest.importorskip("MAVProxy")
 pytest.importorskip("future")
 
@@ -63,16 +65,6 @@ def _wait_file_text(path: Path, text: str, timeout: float, proc) -> None:
     raise AssertionError(f"{path.name} never contained {text!r}:\n{out[-3000:]}")
 
 
-def _stop(proc, timeout: float = 10.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-
-
 def test_mavproxy_watches_an_offboard_flight_and_log_summary_reads_its_tlog(tmp_path):
     lb = Loopback(tmp_path, bridge_args=["--param", "COM_OF_LOSS_T=0.7"])
     mp_dir = tmp_path / "mavproxy"
@@ -98,7 +90,7 @@ def test_mavproxy_watches_an_offboard_flight_and_log_summary_reads_its_tlog(tmp_
             time.sleep(0.1)
         time.sleep(1.5)  # a few more heartbeats: the disarmed vehicle
         assert mp.poll() is None, mp_out.read_text(errors="replace")[-3000:]
-        _stop(mp)
+        stop_process(mp, signal.SIGINT, 10.0)
         assert lb.stop_bridge() == 0
     finally:
         if mp.poll() is None:

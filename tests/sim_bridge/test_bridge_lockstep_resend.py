@@ -6,7 +6,6 @@ import subprocess
 import sys
 import time
 
-import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 

@@ -11,6 +11,7 @@ from sanm_companion.config.validate import ConfigError, Table
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.params import GRAVITY_M_S2
 from sim_bridge.vehicle import JSBSimQuad, Profile, apply_deviations, disturbances_from_table
+from tests.sim_bridge.quad_helpers import started_quad
 
 G = GRAVITY_M_S2
 
@@ -24,12 +25,6 @@ def _table(d, file="scenario.toml"):
     return Table(d, file, "disturbances")
 
 
-def _quad(params, dist=None, **kw):
-    kw.setdefault("on_ground", False)
-    kw.setdefault("initial_position_ned_m", (0.0, 0.0, -5.0))
-    q = JSBSimQuad(params, dist, **kw)
-    q.start()
-    return q
 
 
 # ------------------------------------------------------------------ profile values
@@ -78,7 +73,7 @@ def test_ned_force_step_gives_F_over_m_in_ned_whatever_the_heading(iris):
     F = np.array([1.5, -0.9, -0.6])
     dist = disturbances_from_table(_table({"force": {"kind": "step", "value_ned_N": F.tolist(), "start_s": 0.1}}))
     p = iris.with_changes(drag_area_m2=(0.0, 0.0, 0.0))
-    with _quad(p, dist, initial_yaw_rad=2.0) as q:
+    with started_quad(p, dist, initial_yaw_rad=2.0) as q:
         u = np.full(4, q.hover_cmd)
         seen = []
         for _ in range(300):
@@ -99,7 +94,7 @@ def test_sine_moment_truth_follows_profile(iris):
     dist = disturbances_from_table(_table({"moment": {"kind": "sine", "amplitude_frd_Nm": [0.02, 0.0, 0.0],
                                                       "frequency_hz": 2.0}}))
     J = np.array(iris.inertia_diag_kg_m2)
-    with _quad(iris, dist) as q:
+    with started_quad(iris, dist) as q:
         u = np.full(4, q.hover_cmd)
         p_rate = []
         for _ in range(500):
@@ -121,7 +116,7 @@ def test_payload_drop_changes_mass_inertia_and_hover_balance(iris):
     dist = disturbances_from_table(_table({"payload": [{"kind": "drop", "time_s": 0.5, "mass_kg": 0.3,
                                                          "location_frd_m": [0.0, 0.0, 0.1]}]}))
     p = iris.with_changes(drag_area_m2=(0.0, 0.0, 0.0))
-    with _quad(p, dist) as q:
+    with started_quad(p, dist) as q:
         # hover command balances vehicle + payload
         assert 4 * p.c_T_N_per_radps2 * (q.hover_cmd * p.omega_max_rad_s) ** 2 == pytest.approx(1.8 * G)
         u = np.full(4, q.hover_cmd)
@@ -148,7 +143,7 @@ def test_payload_drop_changes_mass_inertia_and_hover_balance(iris):
 
 def test_payload_pickup_adds_mass(iris):
     dist = disturbances_from_table(_table({"payload": [{"kind": "pickup", "time_s": 0.2, "mass_kg": 0.45}]}))
-    with _quad(iris, dist) as q:
+    with started_quad(iris, dist) as q:
         u = np.full(4, q.hover_cmd)
         q.step(u, 100)
         m0 = q.truth().mass_kg
@@ -164,7 +159,7 @@ def test_motor_efficiency_loss_scales_thrust_and_moment(iris):
     p = iris.with_changes(motor_tau_up_s=0.0, motor_tau_down_s=0.0)
     dist = disturbances_from_table(_table({"motor_efficiency": [{"motor_number": 1, "factor": 0.6,
                                                                   "start_s": 0.05}]}))
-    with _quad(p, dist) as q:
+    with started_quad(p, dist) as q:
         u = np.full(4, q.hover_cmd)
         q.step(u, 60)
         a = q.truth()
@@ -184,7 +179,7 @@ def test_motor_efficiency_loss_scales_thrust_and_moment(iris):
 def test_gust_reaches_the_wind_truth(iris):
     dist = disturbances_from_table(_table({"wind": {"mean_ned_m_s": [2.0, 0.0, 0.0]},
                                            "gust": [{"start_s": 0.1, "rise_s": 0.2, "amplitude_ned_m_s": [0.0, 3.0, -1.0]}]}))
-    with _quad(iris, dist) as q:
+    with started_quad(iris, dist) as q:
         u = np.full(4, q.hover_cmd)
         for _ in range(600):
             q.step(u)
@@ -200,7 +195,7 @@ def test_dryden_turbulence_is_seeded_and_deterministic(iris):
     dist = disturbances_from_table(_table(spec))
 
     def run(seed):
-        with _quad(iris, dist, seed=seed) as q:
+        with started_quad(iris, dist, seed=seed) as q:
             u = np.full(4, q.hover_cmd)
             w = []
             for _ in range(400):
@@ -239,7 +234,7 @@ def test_deviations_make_a_different_true_vehicle(iris):
     np.array([0.5, 0.5, 0.5, 1.01]), np.array([-0.01, 0.5, 0.5, 0.5]), np.array([0.5, 0.5, 0.5]),
 ])
 def test_bad_motor_commands_are_refused_and_change_nothing(iris, bad):
-    with _quad(iris) as q:
+    with started_quad(iris) as q:
         q.step(np.full(4, q.hover_cmd), 3)
         before = q.truth()
         with pytest.raises(ValueError):
@@ -326,7 +321,7 @@ def test_start_writes_a_temporary_model_and_close_removes_it(iris):
 def test_payload_event_at_time_zero_is_already_applied(iris):
     dist = disturbances_from_table(_table({"payload": [{"kind": "drop", "time_s": 0.0, "mass_kg": 0.3},
                                                          {"kind": "pickup", "time_s": 0.0, "mass_kg": 0.2}]}))
-    with _quad(iris, dist) as q:
+    with started_quad(iris, dist) as q:
         assert q.truth().mass_kg == pytest.approx(1.7, rel=1e-7)
         w = q.hover_cmd * iris.omega_max_rad_s
         assert 4 * iris.c_T_N_per_radps2 * w * w == pytest.approx(1.7 * G)

@@ -12,6 +12,7 @@ from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.params import GRAVITY_M_S2
 from sim_bridge.vehicle import JSBSimQuad, disturbances_from_table
 from sim_bridge.vehicle.motors import lag_coefficients, motor_step
+from tests.sim_bridge.quad_helpers import started_quad
 from tests.sim_bridge.rigid_body_reference import RefVehicle, quat_to_R, simulate
 
 G = GRAVITY_M_S2
@@ -23,12 +24,6 @@ def iris():
     return load_vehicle("iris")
 
 
-def _quad(params, dist=None, **kw):
-    kw.setdefault("on_ground", False)
-    kw.setdefault("initial_position_ned_m", (0.0, 0.0, -5.0))
-    q = JSBSimQuad(params, dist, **kw)
-    q.start()
-    return q
 
 
 def _g_at(h_m):
@@ -39,7 +34,7 @@ def _g_at(h_m):
 def test_free_fall(iris):
     """Motors stopped from t = 0 in the air, no drag: z = z0 + g t^2 / 2, x and y unchanged."""
     p = iris.with_changes(drag_area_m2=(0.0, 0.0, 0.0))
-    with _quad(p, initial_position_ned_m=(1.0, -2.0, -50.0), initial_rotor_cmd=0.0) as q:
+    with started_quad(p, initial_position_ned_m=(1.0, -2.0, -50.0), initial_rotor_cmd=0.0) as q:
         zs, ts, fs = [], [], []
         for _ in range(1000):
             q.step(np.zeros(4))
@@ -66,7 +61,7 @@ def _isa_rho(h_m):
 
 def test_free_fall_with_drag_matches_quadratic_drag_law(iris):
     """With the iris drag area (CdA_z 0.05 m^2) the accelerometer reads -0.5 rho v^2 CdA / m."""
-    with _quad(iris, initial_position_ned_m=(0.0, 0.0, -50.0), initial_rotor_cmd=0.0) as q:
+    with started_quad(iris, initial_position_ned_m=(0.0, 0.0, -50.0), initial_rotor_cmd=0.0) as q:
         q.step(np.zeros(4), 1000)
         tr = q.truth()
         rho = q._fdm["atmosphere/rho-slugs_ft3"] * 515.378818    # slug/ft^3 -> kg/m^3
@@ -78,7 +73,7 @@ def test_free_fall_with_drag_matches_quadratic_drag_law(iris):
 
 def test_hover_thrust_equals_weight_holds_altitude(iris):
     """Equal rotor speeds with total thrust m g: altitude within 1 mm over 10 s."""
-    with _quad(iris, initial_position_ned_m=(0.0, 0.0, -2.0)) as q:
+    with started_quad(iris, initial_position_ned_m=(0.0, 0.0, -2.0)) as q:
         u = np.full(4, q.hover_cmd)
         assert 4 * iris.c_T_N_per_radps2 * (u[0] * iris.omega_max_rad_s) ** 2 == pytest.approx(iris.mass_kg * G)
         worst = 0.0
@@ -105,7 +100,7 @@ def _omega_dot(q, u, n_before=5):
 def test_known_body_moment_gives_J_inverse_M(iris):
     M = np.array([0.05, -0.03, 0.02])
     dist = disturbances_from_table(Table({"moment": {"kind": "constant", "value_frd_Nm": M.tolist()}}))
-    with _quad(iris, dist) as q:
+    with started_quad(iris, dist) as q:
         u = np.full(4, q.hover_cmd)
         wdot = _omega_dot(q, u, n_before=1)
         tr = q.truth()
@@ -127,7 +122,7 @@ def _predicted_moment(params, omega):
 def test_rotor_imbalance_gives_predicted_roll_acceleration(iris):
     """Rotor 1 (front right) 5 % faster: roll left (negative p-dot), pitch up, yaw from c_M."""
     p = iris.with_changes(motor_tau_up_s=0.0, motor_tau_down_s=0.0)
-    with _quad(p) as q:
+    with started_quad(p) as q:
         u = np.full(4, q.hover_cmd)
         u[0] *= 1.05
         wdot = _omega_dot(q, u, n_before=2)
@@ -143,7 +138,7 @@ def test_yaw_reaction_torque_sign_and_size():
     """lee2010-style symmetric vehicle: CCW pair faster, CW pair slower, same total thrust:
     pure yaw moment +c_M (sum of w^2 differences) about FRD z."""
     p = load_vehicle("lee2010").with_changes(motor_tau_up_s=0.0, motor_tau_down_s=0.0)
-    with _quad(p) as q:
+    with started_quad(p) as q:
         wh = q.hover_cmd * p.omega_max_rad_s
         delta = 0.05 * wh * wh
         signs = p.rotor_yaw_signs
@@ -161,7 +156,7 @@ def test_yaw_reaction_torque_sign_and_size():
 def test_wind_without_drag_has_no_effect(iris):
     p = iris.with_changes(drag_area_m2=(0.0, 0.0, 0.0))
     dist = disturbances_from_table(Table({"wind": {"mean_ned_m_s": [6.0, -4.0, 1.0]}}))
-    with _quad(p, dist, initial_position_ned_m=(0.0, 0.0, -2.0), initial_yaw_rad=0.7) as q:
+    with started_quad(p, dist, initial_position_ned_m=(0.0, 0.0, -2.0), initial_yaw_rad=0.7) as q:
         u = np.full(4, q.hover_cmd)
         for _ in range(500):
             q.step(u, 4)
@@ -175,7 +170,7 @@ def test_wind_with_drag_gives_predicted_force(iris):
     wind = np.array([6.0, -4.0, 1.0])
     yaw = 0.7
     dist = disturbances_from_table(Table({"wind": {"mean_ned_m_s": wind.tolist()}}))
-    with _quad(iris, dist, initial_position_ned_m=(0.0, 0.0, -2.0), initial_yaw_rad=yaw) as q:
+    with started_quad(iris, dist, initial_position_ned_m=(0.0, 0.0, -2.0), initial_yaw_rad=yaw) as q:
         u = np.full(4, q.hover_cmd)
         q.step(u, 2)
         tr = q.truth()
@@ -236,7 +231,7 @@ def test_dropped_onto_ground_does_not_bounce(iris, rate_hz):
 
 def test_motor_lag_is_the_exact_first_order_solution(iris):
     """Up and down steps: rotor speed follows c + (w0 - c) exp(-(t - t0)/tau) from one step after the command."""
-    with _quad(iris) as q:
+    with started_quad(iris) as q:
         dt = q.dt_s
         wh = q.hover_cmd * iris.omega_max_rad_s
         up_cmd = 0.85 * iris.omega_max_rad_s
@@ -287,7 +282,7 @@ def _scripted_cmd(t, uh):
 def test_equivalence_with_independent_rk4_integrator(iris):
     """Scripted motor sequence (with lag and drag): JSBSim vs classical RK4 in tests/, over 2 s."""
     dt = 1e-3
-    with _quad(iris, physics_rate_hz=1.0 / dt) as q:
+    with started_quad(iris, physics_rate_hz=1.0 / dt) as q:
         uh = q.hover_cmd
         out = [q.truth()]
         for k in range(2000):
