@@ -1,7 +1,7 @@
 """Lint and types as part of the suite, so the README's test command (and ``.ci/run``) runs them.
 
 * ``ruff check .``: the rule families and limits in ``pyproject.toml`` ([tool.ruff]: pyflakes,
-  pycodestyle, bugbear, pyupgrade, simplify, complexity <= 15), over the whole tree.
+  pycodestyle, bugbear, pyupgrade, simplify, complexity <= 15, import order), over the whole tree.
 * ``mypy`` over the packages and modules that are type-clean today (``TYPED_PACKAGES``): the
   control core, the config loaders, the shared models, the MAVLink wire layer, the metrics,
   and the simulator's bridge with its autopilot, links, vehicle, scenarios and truth log,

@@ -52,8 +52,8 @@ The mode tables and the HEARTBEAT decoding are in :mod:`sanm_companion.mavlink.c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from sanm_companion.core.setpoints import ARDUCOPTER_ATTITUDE_P_GAINS, PX4_ATTITUDE_P_GAINS
 from sanm_companion.mavlink import codec

@@ -44,8 +44,8 @@ import sys
 import time
 import traceback
 from collections import deque
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 

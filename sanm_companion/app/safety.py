@@ -26,8 +26,8 @@ Rules (docs/daemon.md gives the operator's view and the exit codes):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 

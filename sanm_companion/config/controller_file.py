@@ -78,8 +78,15 @@ import numpy as np
 
 from sanm_companion.config.paths import resolve_config
 from sanm_companion.config.validate import Table
-from sanm_companion.core.settings import (MAX_PREDICTION_DELAY_S, ControllerConfig, IntegralConfig, NetworkConfig,
-                                          SanmConfig, SliceMask, default_centres)
+from sanm_companion.core.settings import (
+    MAX_PREDICTION_DELAY_S,
+    ControllerConfig,
+    IntegralConfig,
+    NetworkConfig,
+    SanmConfig,
+    SliceMask,
+    default_centres,
+)
 from sanm_companion.core.stability import StabilityDomain, StabilityReport, stability_report
 
 __all__ = ["load_controller_config", "controller_config_from_table"]

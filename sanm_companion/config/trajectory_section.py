@@ -54,8 +54,7 @@ from __future__ import annotations
 import math
 
 from sanm_companion.config.validate import Table
-from sanm_companion.core.trajectory import (DIRECTIONS, YAW_MODES, Circle, Figure8, Hover,
-                                            PointToPoint, Trajectory)
+from sanm_companion.core.trajectory import DIRECTIONS, YAW_MODES, Circle, Figure8, Hover, PointToPoint, Trajectory
 
 __all__ = ["trajectory_from_table", "TRAJECTORY_TYPES"]
 

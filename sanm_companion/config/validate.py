@@ -20,8 +20,8 @@ import math
 import os
 import stat
 import sys
-from typing import Any
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 if sys.version_info >= (3, 11):
     import tomllib as _toml

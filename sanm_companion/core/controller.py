@@ -14,10 +14,10 @@ and is itself immutable after construction (all memory is in the state object).
 
 from __future__ import annotations
 
-from sanm_companion.core.settings import ControllerConfig
 from sanm_companion.core.geometric import GeometricController
 from sanm_companion.core.params import VehicleParams
 from sanm_companion.core.sanm import SanmController
+from sanm_companion.core.settings import ControllerConfig
 
 __all__ = ["CONTROLLER_NAMES", "make_controller"]
 

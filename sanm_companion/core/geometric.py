@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from sanm_companion.core.settings import ControllerConfig
 from sanm_companion.core.allocation import allocation_from_params
 from sanm_companion.core.attitude_command import attitude_command
 from sanm_companion.core.controller_state import ControllerState
 from sanm_companion.core.errors import ControlInputError, ControlOutputError
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
 from sanm_companion.core.predictor import predict, push_history
+from sanm_companion.core.settings import ControllerConfig
 from sanm_companion.core.so3 import angular_velocity_error, attitude_error, hat
 from sanm_companion.core.types import ControlOutput, TrajectorySample, VehicleState
 

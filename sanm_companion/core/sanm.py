@@ -48,7 +48,6 @@ import math
 
 import numpy as np
 
-from sanm_companion.core.settings import ControllerConfig
 from sanm_companion.core.allocation import allocation_from_params
 from sanm_companion.core.attitude_command import attitude_command_tuples
 from sanm_companion.core.controller_state import ControllerState
@@ -57,6 +56,7 @@ from sanm_companion.core.geometric import check_inputs, measured_dt
 from sanm_companion.core.lyapunov import lambda_matrix, solve_lyapunov
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
 from sanm_companion.core.predictor import advance_reference_lists, predict_state_lists, push_history
+from sanm_companion.core.settings import ControllerConfig
 from sanm_companion.core.types import ControlOutput, TrajectorySample, VehicleState, control_output
 
 __all__ = ["SanmController", "rbf"]

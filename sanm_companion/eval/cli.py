@@ -49,11 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Load the suite, fly it, write the reports. Returns the exit code."""
     from sanm_companion.config.validate import ConfigError
+    from sanm_companion.eval.backends import BackendError, make_backend
     from sanm_companion.eval.report import write_all
     from sanm_companion.eval.runner import Progress, build_jobs, run_jobs
     from sanm_companion.eval.suite import load_suite
-
-    from sanm_companion.eval.backends import BackendError, make_backend
 
     prog = "sanm-companion eval"
     if not 1 <= args.jobs <= 256:

@@ -40,16 +40,16 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from sanm_companion.logs.reader import NotATlogError, read_tlog
 from sanm_companion.logs.summary import SANM_KEY, TRUTH_KEY, _f, _n, format_summary, summarize
+from sanm_companion.logs.truth_score import origin_offset_ned_m
 from sanm_companion.logs.ulog import is_ulog, read_ulog
 from sanm_companion.logs.ulog_summary import format_ulog_summary, summarize_ulog
-from sanm_companion.logs.truth_score import origin_offset_ned_m
 from sanm_companion.mavlink import layout
 
 __all__ = ["summarize_flight", "format_combined", "tlog_clock_map"]

@@ -60,9 +60,9 @@ import math
 import os
 import stat
 import struct
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import BinaryIO
-from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 

@@ -48,8 +48,8 @@ from __future__ import annotations
 import errno
 import os
 import time
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 
 os.environ.setdefault("MAVLINK20", "1")
 

@@ -29,8 +29,8 @@ thrust error of the fit is 2.5 % of ``spin_max``'s thrust.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 

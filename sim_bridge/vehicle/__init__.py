@@ -6,8 +6,15 @@ Public API: :class:`JSBSimQuad`, :class:`VehicleTruth`, :class:`DisturbanceSpec`
 """
 
 from sim_bridge.vehicle.disturbances import (
-    DisturbanceSpec, Gust, MotorEfficiency, PayloadEvent, Profile, SineComponent, WindSpec,
-    apply_deviations, disturbances_from_table,
+    DisturbanceSpec,
+    Gust,
+    MotorEfficiency,
+    PayloadEvent,
+    Profile,
+    SineComponent,
+    WindSpec,
+    apply_deviations,
+    disturbances_from_table,
 )
 from sim_bridge.vehicle.jsbsim_quad import JSBSimQuad
 from sim_bridge.vehicle.truth import VehicleTruth

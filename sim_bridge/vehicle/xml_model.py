@@ -24,8 +24,8 @@ JSBSim's structural frame has x aft, y right, z up (locations); BODY directions 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
 

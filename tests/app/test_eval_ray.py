@@ -22,9 +22,9 @@ if importlib.util.find_spec("ray") is None:
     pytest.skip("ray is not installed (pip install 'sanm-companion[ray]'); the Ray backend tests need it",
                 allow_module_level=True)
 
-from sanm_companion.eval.ray_head import LOOPBACK_ENV, _identity      # noqa: E402
-from sanm_companion.eval.runner import build_jobs, run_jobs            # noqa: E402
-from sanm_companion.eval.suite import load_suite                       # noqa: E402
+from sanm_companion.eval.ray_head import LOOPBACK_ENV, _identity  # noqa: E402
+from sanm_companion.eval.runner import build_jobs, run_jobs  # noqa: E402
+from sanm_companion.eval.suite import load_suite  # noqa: E402
 
 pytestmark = pytest.mark.integration
 

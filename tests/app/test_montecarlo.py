@@ -18,9 +18,19 @@ import pytest
 
 from sanm_companion.config.validate import ConfigError
 from sanm_companion.eval import cli as eval_cli
-from sanm_companion.eval.montecarlo import (Distribution, Parameter, apply_draws, draw_all, draw_sample,
-                                            format_path, get_path, parse_path, percentile, sample_seed,
-                                            wilson_interval)
+from sanm_companion.eval.montecarlo import (
+    Distribution,
+    Parameter,
+    apply_draws,
+    draw_all,
+    draw_sample,
+    format_path,
+    get_path,
+    parse_path,
+    percentile,
+    sample_seed,
+    wilson_interval,
+)
 from sanm_companion.eval.runner import Job, build_jobs, execute, run_jobs
 from sanm_companion.eval.suite import load_suite
 
@@ -322,8 +332,8 @@ def _strip(runs):
 def test_jobs_travel_to_a_node_with_another_install_folder():
     """A built-in scenario named by the driver's path is found in the worker's own install;
     a Monte-Carlo job carries its base table, so the worker needs no file at all."""
-    from sanm_companion.eval.runner import scenario_path
     from sanm_companion.config.paths import configs_dir
+    from sanm_companion.eval.runner import scenario_path
 
     elsewhere = "/nonexistent/site-packages/sanm_companion/configs/scenarios/step_force.toml"
     assert scenario_path(elsewhere) == str(configs_dir() / "scenarios" / "step_force.toml")

@@ -10,8 +10,13 @@ import pytest
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.params import GRAVITY_M_S2
 from sim_bridge.ardupilot.frame import (
-    PARAMETER_NOTES, MotorSetup, arducopter_parameters, best_thrust_expo, hover_throttle,
-    quad_x_rotor_order, rotor_commands,
+    PARAMETER_NOTES,
+    MotorSetup,
+    arducopter_parameters,
+    best_thrust_expo,
+    hover_throttle,
+    quad_x_rotor_order,
+    rotor_commands,
 )
 
 IRIS = load_vehicle("iris")

@@ -19,7 +19,12 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.ardupilot.launcher import (
-    ArduPilotBuild, ArduPilotError, ArduPilotSitl, find_ardupilot_builds, instance_ports, ports_free,
+    ArduPilotBuild,
+    ArduPilotError,
+    ArduPilotSitl,
+    find_ardupilot_builds,
+    instance_ports,
+    ports_free,
 )
 from tests.ardupilot.harness import SitlPair, require_build
 

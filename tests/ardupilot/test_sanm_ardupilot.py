@@ -34,8 +34,8 @@ import time
 import numpy as np
 import pytest
 
-from tests.process_output import read_stderr_until
 from tests.ardupilot.harness import require_build
+from tests.process_output import read_stderr_until
 
 pytestmark = pytest.mark.integration
 
@@ -262,8 +262,8 @@ def test_arducopter_not_answering_is_one_line_no_hang_everything_stopped(tmp_pat
     """SITL started but its physics is not on its JSON port (sim-bridge told another one), so
     ArduPilot never opens its MAVLink ports: the ready wait gives up after --ap-ready-timeout-s
     with one line naming the port, and SITL and the bridge are stopped."""
-    from sanm_companion.app.sitl_ardupilot import launch_ardupilot
     from sanm_companion.app.sitl import free_udp_port
+    from sanm_companion.app.sitl_ardupilot import launch_ardupilot
 
     b = require_build()
     lines: list[str] = []

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from sanm_companion.config.controller_file import load_controller_config
-from sanm_companion.core.settings import default_centres
 from sanm_companion.config.validate import ConfigError
 from sanm_companion.config.vehicle_file import load_vehicle
+from sanm_companion.core.settings import default_centres
 
 
 def write(tmp_path, text, name="c.toml"):
@@ -82,8 +82,9 @@ def test_neuron_sweep_keeps_the_effective_adaptation_gain(n):
     """gamma |h(0)|^2 (the rate phi_bar moves per unit of E^T P B at zero error) is the
     same for every neuron count; checked against the summed squared activations."""
     import numpy as np
-    from sanm_companion.core.settings import origin_gain
+
     from sanm_companion.core.sanm import rbf
+    from sanm_companion.core.settings import origin_gain
     base = load_controller_config("default")
     swept = base.with_sanm(neurons=n)
     for net0, net1, g0, g1 in ((base.sanm.network_x, swept.sanm.network_x, base.sanm.gamma_x, swept.sanm.gamma_x),

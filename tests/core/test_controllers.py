@@ -8,15 +8,14 @@ import numpy as np
 import pytest
 
 from sanm_companion.config.controller_file import load_controller_config
-from sanm_companion.core.settings import SliceMask
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.controller import make_controller
 from sanm_companion.core.controller_state import ControllerState
 from sanm_companion.core.errors import ControlInputError
 from sanm_companion.core.params import GRAVITY_M_S2
+from sanm_companion.core.settings import SliceMask
 from sanm_companion.core.so3 import euler_to_R
 from sanm_companion.core.types import TrajectorySample, VehicleState
-
 from tests.core.ideal_plant import IdealPlant, fly
 
 Z = np.zeros(3)

@@ -21,7 +21,6 @@ from sanm_companion.core.params import GRAVITY_M_S2
 from sanm_companion.core.so3 import vee
 from sanm_companion.core.trajectory import Figure8
 from sanm_companion.core.types import VehicleState
-
 from tests.core.ideal_plant import expm_so3
 
 E3 = np.array([0.0, 0.0, 1.0])

@@ -18,8 +18,6 @@ from sanm_companion.core.controller import make_controller
 from sanm_companion.core.predictor import advance_reference_lists, predict, predict_state_lists, push_history
 from sanm_companion.core.so3 import euler_to_R
 from sanm_companion.core.trajectory import Figure8
-
-
 from tests.core.ideal_plant import IdealPlant
 from tests.core.test_controllers import circle_ref
 

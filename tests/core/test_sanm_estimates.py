@@ -15,10 +15,8 @@ from sanm_companion.core.controller_state import BOUND_BITS, ControllerState
 from sanm_companion.core.so3 import euler_to_R, rotation_angle_rad
 from sanm_companion.core.types import VehicleState
 from sanm_companion.mavlink import layout
-
 from tests.core.ideal_plant import IdealPlant
 from tests.core.test_controllers import Z, hover_ref
-
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from sanm_companion.common.px4_mixer import (PX4_SITL_ESC_MAPS, Px4Mixer, load_mixer_geometry, mismatch, mix,
-                                             mixer_scales, px4_esc_map)
+from sanm_companion.common.px4_mixer import (
+    PX4_SITL_ESC_MAPS,
+    Px4Mixer,
+    load_mixer_geometry,
+    mismatch,
+    mix,
+    mixer_scales,
+    px4_esc_map,
+)
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core import setpoints as sp
 from sanm_companion.core.so3 import R_to_quat

@@ -17,8 +17,13 @@ from sanm_companion.config.validate import ConfigError
 from sanm_companion.config.vehicle_file import load_vehicle
 from sanm_companion.core.controller import make_controller
 from sanm_companion.core.stability import (
-    StabilityDomain, c_R_bound, coupling_xi, in_rotational_domain, rbf_norm_max, xi_bound)
-
+    StabilityDomain,
+    c_R_bound,
+    coupling_xi,
+    in_rotational_domain,
+    rbf_norm_max,
+    xi_bound,
+)
 from tests.core.ideal_plant import IdealPlant
 
 K_R, K_OM = 107.0, 31.0

@@ -26,8 +26,16 @@ import pytest
 
 from sanm_companion.config.trajectory_section import trajectory_from_table
 from sanm_companion.config.validate import ConfigError, Table
-from sanm_companion.core.trajectory import (Circle, Figure8, Hover, PointToPoint, Sequence,
-                                            heading_from_yaw, mission, rest_to_rest_profile)
+from sanm_companion.core.trajectory import (
+    Circle,
+    Figure8,
+    Hover,
+    PointToPoint,
+    Sequence,
+    heading_from_yaw,
+    mission,
+    rest_to_rest_profile,
+)
 
 H = 1e-3
 LEVELS = ("x_ned_m", "v_ned_m_s", "a_ned_m_s2", "j_ned_m_s3", "s_ned_m_s4")

@@ -13,7 +13,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from sanm_companion.app.pty_pair import PtyPair  # noqa: E402
 from sanm_companion.app.sitl import free_udp_port  # noqa: E402
-from sanm_companion.mavlink.urls import DEFAULT_BAUD, URLError, parse_connection_url as parse  # noqa: E402
+from sanm_companion.mavlink.urls import DEFAULT_BAUD, URLError  # noqa: E402
+from sanm_companion.mavlink.urls import parse_connection_url as parse
 
 BY_PATH = "/dev/serial/by-path/pci-0000:00:14.0-usb-0:2:1.0-port0"
 

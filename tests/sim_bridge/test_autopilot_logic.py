@@ -11,11 +11,16 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sanm_companion.config.vehicle_file import load_vehicle
-from sanm_companion.core.so3 import euler_to_R, R_to_quat
+from sanm_companion.core.so3 import R_to_quat, euler_to_R
 from sim_bridge.autopilot.actuators import ActuatorMapper
 from sim_bridge.autopilot.commander import (
-    MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_TEMPORARILY_REJECTED, Commander, LandDetector,
-    Observation, OutputSource,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    Commander,
+    LandDetector,
+    Observation,
+    OutputSource,
 )
 from sim_bridge.autopilot.modes import FlightMode, custom_mode_of, mode_from_custom
 from sim_bridge.autopilot.params import ParamStore

@@ -19,7 +19,15 @@ import numpy as np
 import pytest
 
 from tests.sim_bridge.test_bridge_pymavlink import (
-    PX4_HOLD, PX4_OFFBOARD, BridgeProcess, Seen, client, command, mavlink, pump, wait_heartbeat,
+    PX4_HOLD,
+    PX4_OFFBOARD,
+    BridgeProcess,
+    Seen,
+    client,
+    command,
+    mavlink,
+    pump,
+    wait_heartbeat,
 )
 
 pytestmark = pytest.mark.integration

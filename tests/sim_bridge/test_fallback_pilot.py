@@ -25,8 +25,7 @@ from sim_bridge.autopilot.commander import Commander, Observation, OutputSource
 from sim_bridge.autopilot.fallback import MAX_GAP_S, FallbackPilot, hover_thrust_of
 from sim_bridge.autopilot.modes import FlightMode
 from sim_bridge.autopilot.params import ParamStore
-from sim_bridge.autopilot.px4_position import (PositionSetpoint, Px4PositionControl, Px4PositionGains,
-                                               constrain_xy)
+from sim_bridge.autopilot.px4_position import PositionSetpoint, Px4PositionControl, Px4PositionGains, constrain_xy
 from sim_bridge.vehicle import JSBSimQuad
 from sim_bridge.vehicle.disturbances import DisturbanceSpec, Profile
 

@@ -12,8 +12,18 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.px4.launcher import (
-    DEFAULT_PARAMS, Px4Build, Px4BuildError, Px4Ports, Px4Sitl, Px4StartError, find_px4_builds, inspect_build,
-    loss_timeout_params, parse_version, select_build, unpack_tarball,
+    DEFAULT_PARAMS,
+    Px4Build,
+    Px4BuildError,
+    Px4Ports,
+    Px4Sitl,
+    Px4StartError,
+    find_px4_builds,
+    inspect_build,
+    loss_timeout_params,
+    parse_version,
+    select_build,
+    unpack_tarball,
 )
 
 SCRIPT = """#!/bin/sh

@@ -20,8 +20,16 @@ from sim_bridge.link.codec import GeoOrigin, ned_to_geodetic, pressure_Pa_at  # 
 from sim_bridge.px4 import codec  # noqa: E402
 from sim_bridge.px4.actuators import RotorSpeedMap, hover_output  # noqa: E402
 from sim_bridge.px4.sensors import (  # noqa: E402
-    ACCEL_DITHER_M_S2, GYRO_DITHER_RAD_S, SensorModel, SensorSpec, isa_density_kg_m3, isa_pressure_Pa,
-    isa_temperature_C, parse_override, sensors_from_table, sensors_with_overrides,
+    ACCEL_DITHER_M_S2,
+    GYRO_DITHER_RAD_S,
+    SensorModel,
+    SensorSpec,
+    isa_density_kg_m3,
+    isa_pressure_Pa,
+    isa_temperature_C,
+    parse_override,
+    sensors_from_table,
+    sensors_with_overrides,
 )
 
 HOME = GeoOrigin()

@@ -71,8 +71,8 @@ def test_junk_bad_crc_and_false_magic_bytes_are_skipped_and_counted():
 
 
 def test_truth_log_round_trip(tmp_path):
-    from sanm_companion.logs.reader import read_tlog
     from sanm_companion.config.vehicle_file import load_vehicle
+    from sanm_companion.logs.reader import read_tlog
     from sim_bridge.truth_log import TruthLogWriter
     from sim_bridge.vehicle import JSBSimQuad
 
