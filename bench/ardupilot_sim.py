@@ -83,8 +83,10 @@ def main(argv=None) -> int:
         t_start = time.monotonic()
         bridge = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         sitl.start()
+        sitl_proc = sitl.proc
+        assert sitl_proc is not None  # start() made it (and nothing unsets it)
         if args.pin is not None:
-            for pid in (bridge.pid, sitl.proc.pid):
+            for pid in (bridge.pid, sitl_proc.pid):
                 os.sched_setaffinity(pid, {args.pin})
         print("physics: sim-bridge " + " ".join(cmd[3:]))
         print("sitl:    " + " ".join(sitl.command()))
@@ -117,11 +119,11 @@ def main(argv=None) -> int:
         z0 = wait(lambda x: x.get_type() == "LOCAL_POSITION_NED", 30).z
         command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
         first = wait(lambda x: x.get_type() == "LOCAL_POSITION_NED" and abs(x.z - (z0 - 2.0)) < 0.05, 120)
-        w0, c0 = time.monotonic(), (_cpu_s(bridge.pid), _cpu_s(sitl.proc.pid))
+        w0, c0 = time.monotonic(), (_cpu_s(bridge.pid), _cpu_s(sitl_proc.pid))
         t0 = first.time_boot_ms / 1000.0
         last = wait(lambda x: x.get_type() == "LOCAL_POSITION_NED" and x.time_boot_ms / 1000.0 >= t0 + args.hold_s,
                     30 * args.hold_s + 60)
-        w1, c1 = time.monotonic(), (_cpu_s(bridge.pid), _cpu_s(sitl.proc.pid))
+        w1, c1 = time.monotonic(), (_cpu_s(bridge.pid), _cpu_s(sitl_proc.pid))
         sim_s, wall_s = last.time_boot_ms / 1000.0 - t0, w1 - w0
         m.close()
     except ArduPilotError as exc:

@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import os
 import time
+from typing import Any
 
 import numpy as np
 
@@ -77,8 +78,8 @@ def main() -> None:
     ap.add_argument("--delay-s", type=float, default=0.0)
     ap.add_argument("--held", action="store_true")
     args = ap.parse_args()
-    cfg = load_controller_config("default").with_sanm(neurons=args.neurons,
-                                                       **({"omega_c": "held"} if args.held else {}))
+    held: dict[str, Any] = {"omega_c": "held"} if args.held else {}   # with_sanm(**changes)
+    cfg = load_controller_config("default").with_sanm(neurons=args.neurons, **held)
     if args.delay_s:
         cfg = dataclasses.replace(cfg, prediction_delay_s=args.delay_s)
     la = os.getloadavg()

@@ -34,6 +34,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -63,7 +64,7 @@ def _control_rate(tlog: Path) -> dict:
 def fly(tmp: Path, scenario: str, flood: dict | None, timeout_s: float = 180.0) -> dict:
     """One real-time flight; ``flood``: ``{"link", "kind", "rate", "seconds"}`` or None."""
     tmp.mkdir(parents=True, exist_ok=True)
-    out = {"flood": None}
+    out: dict[str, Any] = {"flood": None}
     with Loopback(tmp, scenario=scenario, lockstep=False, bridge_quiet=False) as lb:
         lb.start()
         ports = lb.bridge_local_ports()
@@ -82,6 +83,7 @@ def fly(tmp: Path, scenario: str, flood: dict | None, timeout_s: float = 180.0) 
                 if proc.poll() is None:
                     proc.kill()
                 proc.wait(10)
+            assert proc.stdout is not None  # a pipe
             out["flood"] = json.loads(proc.stdout.read() or "{}")
         code = lb.wait_daemon(timeout_s)
         lb.stop_bridge()

@@ -74,7 +74,9 @@ def main() -> None:
     else:
         ap.error("--values is required for a setting other than c_R_s")
     scen = sorted(set(DISTURBANCE) | set(ATTITUDE))
-    jobs = [(n, "geometric", None, None, s) for n in scen for s in range(args.seeds)]
+    # (scenario, law, setting or None, value or None, seed)
+    jobs: list[tuple[str, str, str | None, float | None, int]] = [
+        (n, "geometric", None, None, s) for n in scen for s in range(args.seeds)]
     for v in values:
         for n in scen:
             for s in range(args.seeds):

@@ -54,7 +54,9 @@ def main() -> int:
     with Px4Pair(tmp, build, "hover_nominal") as pair:
         pair.sitl.wait_ready(timeout_s=120)
         client = MissionClient(pair.sitl.ports, timeout_s=max(120.0, 4 * args.seconds))
-        pids = {"sim-bridge": pair.bridge.pid, "px4": pair.sitl.proc.pid}
+        bridge, px4 = pair.bridge, pair.sitl.proc
+        assert bridge is not None and px4 is not None  # both started by Px4Pair.start()
+        pids = {"sim-bridge": bridge.pid, "px4": px4.pid}
 
         def mark(key):
             cpu[key] = {k: _cpu_s(p) for k, p in pids.items()}
@@ -66,6 +68,9 @@ def main() -> int:
         finally:
             client.close()
         pair.stop_bridge()
+    # a whole flight: fly_takeoff_hold_land returns once PX4 disarmed after the landing
+    assert rec.t_hold_start is not None and rec.t_hold_end is not None and rec.wall_hold is not None
+    assert rec.t_armed is not None and rec.t_disarmed is not None
     sim_s = rec.t_hold_end - rec.t_hold_start
     wall_s = rec.wall_hold[1] - rec.wall_hold[0]
     print(f"command: python bench/px4_sim.py --version {args.version} --seconds {args.seconds:g}  "

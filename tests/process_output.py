@@ -12,6 +12,7 @@ def read_stderr_until(proc: subprocess.Popen, until: str, timeout_s: float) -> l
     """The lines ``proc`` wrote to its stderr (a pipe) up to the first that contains
     ``until``; AssertionError with the last 20 lines if it does not come within
     ``timeout_s`` (wall s) or the pipe closes first."""
+    assert proc.stderr is not None  # the callers start proc with stderr=subprocess.PIPE
     fd = proc.stderr.fileno()
     os.set_blocking(fd, False)
     buf, lines = b"", []

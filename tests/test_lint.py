@@ -2,12 +2,8 @@
 
 * ``ruff check .``: the rule families and limits in ``pyproject.toml`` ([tool.ruff]: pyflakes,
   pycodestyle, bugbear, pyupgrade, simplify, complexity <= 15, import order), over the whole tree.
-* ``mypy`` over the packages and modules that are type-clean today (``TYPED_PACKAGES``): the
-  control core, the config loaders, the shared models, the MAVLink wire layer, the metrics,
-  and the simulator's bridge with its autopilot, links, vehicle, scenarios and truth log,
-  with everything they import. The rest of the tree is configured in
-  ``[tool.mypy]`` and checked by ``mypy`` with no arguments, but not clean yet (issue 14);
-  a package joins the list here when it is.
+* ``mypy`` with no arguments: the whole tree as ``[tool.mypy]`` configures it (the two
+  packages, the tests, the benches and the configs), with no file excluded.
 
 Both tools come with the ``test`` extra, pinned; without them (a bare ``pip install -e .``)
 these tests skip, saying so.
@@ -23,9 +19,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TYPED_PACKAGES = ("sanm_companion/core", "sanm_companion/config", "sanm_companion/common", "sanm_companion/mavlink",
-                  "sanm_companion/metrics.py", "sim_bridge/bridge.py", "sim_bridge/autopilot", "sim_bridge/link",
-                  "sim_bridge/vehicle", "sim_bridge/scenario.py", "sim_bridge/sim_setup.py", "sim_bridge/truth_log.py")
 
 
 def _tool(name: str) -> None:
@@ -40,8 +33,8 @@ def test_ruff_is_clean():
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
 
 
-def test_mypy_is_clean_on_the_typed_packages(tmp_path):
+def test_mypy_is_clean(tmp_path):
     _tool("mypy")
-    r = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path / "mypy"), *TYPED_PACKAGES],
+    r = subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path / "mypy")],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]

@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from sanm_companion.app.autopilots import PROFILES, PX4, AutopilotProfile, profile_for
 from sanm_companion.app.safety import SafetyConfig, refusal_action
@@ -249,7 +250,7 @@ class FlightMachine:
         self._stream_queue: list = []     # stream requests of this round not sent yet
         self.params: dict = {}            # phase setup: parameters read (name -> value)
         self._setup_queue: list = []      # phase setup: (kind, item) still to do
-        self._setup_item = None           # the one in progress
+        self._setup_item: tuple[str, Any] | None = None   # the one in progress
         self._setup_sent_s = math.nan
         self._setup_sends = 0
         self._samples_seen: set = set()
@@ -343,7 +344,9 @@ class FlightMachine:
         P = self.profile
         if self.phase == "connect":
             self.autopilot = hb.autopilot
-            self.profile = P = profile_for(hb.autopilot)
+            prof = profile_for(hb.autopilot)
+            assert prof is not None   # a supported autopilot (refused above otherwise)
+            self.profile = P = prof
             self._enter("stream", now_s, "neutral")
             self._stream_requests = 1
             acts.append(Report(f"autopilot found: {P.name} ({hb.mode}, {'armed' if hb.armed else 'disarmed'}); "
@@ -538,6 +541,7 @@ class FlightMachine:
         return acts + self._begin_prestream(now_s)
 
     def _setup_send(self) -> list:
+        assert self._setup_item is not None   # every caller has just set or checked it
         kind, item = self._setup_item
         if kind == "read":
             return [SendParam(item.name, None, item.param_type)]

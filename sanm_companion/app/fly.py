@@ -52,12 +52,13 @@ import numpy as np
 from sanm_companion.app import flight as fl
 from sanm_companion.app import safety as sf
 from sanm_companion.app import session as ss
-from sanm_companion.app.autopilots import PROFILES, profile_for
+from sanm_companion.app.autopilots import PROFILES, AutopilotProfile, profile_for
 from sanm_companion.app.monitor import FAILSAFE
 from sanm_companion.config.mission_file import MIN_CLEARANCE_M
 from sanm_companion.core.params import GRAVITY_M_S2
-from sanm_companion.core.setpoints import ThrustModel, arducopter_air_density_ratio
+from sanm_companion.core.setpoints import Setpoint, ThrustModel, arducopter_air_density_ratio
 from sanm_companion.core.trajectory import lowest_z_ned_m
+from sanm_companion.core.types import VehicleState
 from sanm_companion.mavlink import codec, layout
 from sanm_companion.mavlink.fastpath import pack as _fast_pack
 from sanm_companion.mavlink.link import MavlinkLink
@@ -170,16 +171,18 @@ class FlyDaemon:
         self.source: StateSource | None = None
         self.tlog: TlogWriter | None = None
         self.session: ss.ControlSession | None = None
-        self._wake_r = self._wake_w = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
         self._interrupt_requests = 0
         self._interrupts_handled = 0
         self._last_t_us = 0
         self._last_send_wall = -math.inf
-        self._pending_sp = None   # (t_us, setpoint) of the newest state, sent after the drain
-        self._last_sp = None      # the last controller setpoint (held while the feed is stale)
+        # (t_us, setpoint) of the newest state, sent after the drain
+        self._pending_sp: tuple[int, Setpoint] | None = None
+        self._last_sp: Setpoint | None = None      # the last controller setpoint (held while the feed is stale)
         # telemetry of the last controller step, built and sent after that step's setpoint
         # (off the state -> setpoint path) and before anything else goes out
-        self._pending_tlm = None
+        self._pending_tlm: tuple[VehicleState, ss.Step, bool] | None = None
         self._stale_reported = False
         self._landed_state: int | None = None  # EXTENDED_SYS_STATE, if the autopilot sends it
         self._nvf_next_t = -math.inf
@@ -199,8 +202,8 @@ class FlyDaemon:
         self._clock_samples: deque = deque()
         self.counts = {"resent": 0, "output_refused": 0, "superseded": 0, "timesync_replies": 0,
                        "state_gaps": 0}
-        self.profile = None                 # the AutopilotProfile found (first HEARTBEAT)
-        self._pressure = None               # ArduPilot: (Pa, degC) of its last SCALED_PRESSURE
+        self.profile: AutopilotProfile | None = None   # the AutopilotProfile found (first HEARTBEAT)
+        self._pressure: tuple[float, float] | None = None   # ArduPilot: (Pa, degC) of its last SCALED_PRESSURE
         self.thrust_info: dict = {}         # how the normalized thrust is made (summary)
         self.result_code: int | None = None
         self.result_reason = ""
@@ -233,6 +236,7 @@ class FlyDaemon:
     def _build_session(self, cfg: ss.SessionConfig) -> None:
         self.opt.session = cfg
         self.session = ss.ControlSession(self.mission, cfg, self.opt.controller, self._factory)
+        assert self.link is not None   # open() made it before the first session
         self.sink = SetpointSink(self.link, cfg.output, self.opt.target_system, self.opt.target_component,
                                  n_motors=len(self.mission.nominal.rotors))
         self.machine.cfg = dataclasses.replace(self.machine.cfg, stream_min_hz=STREAM_MIN_HZ[cfg.output])
@@ -244,6 +248,7 @@ class FlyDaemon:
         if prof is None or self.profile is not None:
             return
         self.profile = prof
+        assert self.source is not None   # open() made it
         if self.source.kind != prof.state_kind or prof.velocity_bias_tau_s > 0.0:
             self.source = StateSource(self.opt.target_system, self.opt.target_component, kind=prof.state_kind,
                                       velocity_bias_tau_s=prof.velocity_bias_tau_s)
@@ -340,14 +345,17 @@ class FlyDaemon:
                 self._status(a.text, a.severity)
             elif isinstance(a, fl.SendCommand):
                 self._flush_setpoint(now)
+                assert self.link is not None   # open() made it
                 self._send(codec.command_long(self.link.mav, self.opt.target_system,
                                               self.opt.target_component, a.command, a.params,
                                               a.confirmation))
                 if a.command == fl.MAV_CMD_SET_MESSAGE_INTERVAL:
+                    assert self.source is not None   # open() made it
                     self.source.reset_rate()
                     self._stream_n0 = self.source.n_states
             elif isinstance(a, fl.SendParam):
                 name = a.name.encode("ascii")
+                assert self.link is not None   # open() made it
                 if a.value is None:
                     msg = self.link.mav.param_request_read_encode(self.opt.target_system, self.opt.target_component,
                                                                   name, -1)
@@ -383,6 +391,7 @@ class FlyDaemon:
         """Send ``msg`` after the pending step telemetry (so the wire order stays step order)."""
         if self._pending_tlm is not None:
             self._flush_telemetry()
+        assert self.link is not None   # open() made it
         return self.link.send(msg)
 
     def _send_cmd(self, t_us: int, setpoint, now: float, after_telemetry: bool = True) -> None:
@@ -390,6 +399,7 @@ class FlyDaemon:
         which goes out ahead of its own step's telemetry."""
         if after_telemetry and self._pending_tlm is not None:
             self._flush_telemetry()
+        assert self.sink is not None   # open() made it
         try:
             self.sink.send(t_us, setpoint)
         except codec.CodecError as exc:  # never happens with a checked command; counted if it does
@@ -418,8 +428,10 @@ class FlyDaemon:
         self._do(self.machine.start(now), now)
         while self.result_code is None:
             timeout = max(0.0, min(self._hb_next - now, 0.02))
+            assert self.link is not None and self._wake_r is not None   # open() made them
             try:
-                ready, _, _ = select.select([self.link.fileno(), self._wake_r], [], [], timeout)
+                rlist: list[int | socket.socket] = [self.link.fileno(), self._wake_r]
+                ready, _, _ = select.select(rlist, [], [], timeout)
             except InterruptedError:  # pragma: no cover - PEP 475 retries select
                 ready = []
             now = self.clock()
@@ -457,6 +469,7 @@ class FlyDaemon:
 
     def _drain_wake(self) -> None:
         """Empty the wake-up socket (the signal handlers' bytes)."""
+        assert self._wake_r is not None   # _run() calls this only when it is ready
         try:
             while self._wake_r.recv(64):
                 pass
@@ -466,6 +479,7 @@ class FlyDaemon:
     def _count_unacted(self, rest: list, now: float) -> None:
         """The messages of a batch after the one that ended the run: already received (and
         logged): keep the state count true to the log, without acting on them."""
+        assert self.source is not None   # open() made it
         for msg in rest:
             if (msg.get_type() in self.source.message_types
                     and msg.get_srcSystem() == self.opt.target_system
@@ -475,6 +489,7 @@ class FlyDaemon:
     def _dispatch(self, msg, now: float) -> None:
         if msg.get_srcSystem() != self.opt.target_system or msg.get_srcComponent() != self.opt.target_component:
             return
+        assert self.source is not None   # open() made it
         kind = msg.get_type()
         if kind in self.source.message_types:
             state = self.source.accept(msg, now)
@@ -513,6 +528,7 @@ class FlyDaemon:
     def _on_timesync(self, msg, now: float) -> None:
         tc1, ts1 = int(msg.tc1), int(msg.ts1)
         if tc1 == 0:   # a request from the autopilot: answer with our clock
+            assert self.link is not None   # open() made it
             self.link.send(self.link.mav.timesync_encode(time.monotonic_ns(), ts1))
             return
         sent = self._ts_sent.pop(ts1, None)
@@ -521,6 +537,7 @@ class FlyDaemon:
         sent_wall, sent_vehicle = sent
         self.counts["timesync_replies"] += 1
         latency = (now - sent_wall) * self._clock_rate()
+        assert self.source is not None and self.session is not None   # open() made them
         last = self.source.last
         if last is not None and math.isfinite(sent_vehicle):
             rate = self.source.rate_hz()
@@ -541,6 +558,7 @@ class FlyDaemon:
         # replies to requests older than a few periods will not come: keep the table small
         for k in [k for k, (t, _) in self._ts_sent.items() if now - t > 4.0]:
             del self._ts_sent[k]
+        assert self.source is not None and self.link is not None   # open() made them
         last = self.source.last
         self._ts_sent[ts1] = (now, float(last.t_s) if last is not None else math.nan)
         self._send(self.link.mav.timesync_encode(0, ts1))
@@ -548,6 +566,7 @@ class FlyDaemon:
     # ------------------------------------------------------------------ periodic
     def _periodic(self, now: float) -> None:
         if now >= self._hb_next:
+            assert self.link is not None   # open() made it
             self._send(codec.companion_heartbeat(self.link.mav))
             self._hb_next = now + 1.0
         self._check_log()
@@ -556,6 +575,7 @@ class FlyDaemon:
         if self.result_code is not None:
             return
         if m.phase == "stream":
+            assert self.source is not None   # open() made it
             self._do(m.on_state_rate(self.source.rate_hz(), self.source.n_states - self._stream_n0, now), now)
         if m.phase not in ("idle", "connect", "done") and self._heartbeat_lost(now):
             self._do(m.on_heartbeat_lost(now), now)
@@ -567,6 +587,7 @@ class FlyDaemon:
             return
         # the state feed: fresh, stale (hold the last safe command), or lost
         if m.phase not in ("stream", "connect", "idle"):
+            assert self.source is not None   # open() made it
             last = self.source.last_wall_s if math.isfinite(self.source.last_wall_s) else self._start_wall
             cfg = self.opt.flight.safety
             if self.opt.lockstep:
@@ -593,6 +614,7 @@ class FlyDaemon:
     def _heartbeat_lost(self, now: float) -> bool:
         cfg = self.opt.flight.safety
         if self.opt.lockstep:
+            assert self.source is not None   # open() made it
             last = self.source.last
             vehicle_now = float(last.t_s) if last is not None else math.nan
             return sf.lockstep_heartbeat_lost(vehicle_now, self._last_hb_vehicle, now, self._last_hb_wall,
@@ -612,10 +634,12 @@ class FlyDaemon:
         """The setpoint to hold: the last controller one in flight, else zero thrust."""
         if self.machine.output == "control" and self._last_sp is not None:
             return self._last_sp
+        assert self.session is not None and self.source is not None   # open() made them
         return self.session.neutral_setpoint(self.source.last)
 
     def _on_interrupt(self, now: float) -> None:
         self._do(self.machine.on_interrupt(now), now)
+        assert self.session is not None and self.source is not None   # open() made them
         if self.machine.phase == "landing" and self.session.kind != ss.LANDING and self.source.last is not None:
             self.session.begin_landing(self.source.last)
 
@@ -658,6 +682,7 @@ class FlyDaemon:
             return
         if m.output in ("neutral", "idle"):
             self._last_t_us = t_us
+            assert self.session is not None   # open() made it
             self._queue(t_us, self.session.neutral_setpoint(state))
             return
         self._control(state, t_us, now)
@@ -665,6 +690,7 @@ class FlyDaemon:
     def _on_ground(self, state) -> bool:
         if self._landed_state is not None:
             return self._landed_state == 1   # MAV_LANDED_STATE_ON_GROUND
+        assert self.session is not None   # open() made it
         g = self.session.ground_ned_m
         cfg = self.opt.session
         return (g is not None and abs(float(state.x_ned_m[2]) - float(g[2])) <= cfg.landed_tol_m
@@ -674,6 +700,7 @@ class FlyDaemon:
         if self._pending_tlm is not None:  # a second state in one drain: the first one's telemetry first
             self._flush_telemetry()
         use_landed = self.profile is None or self.profile.landed_state_ends_landing
+        assert self.session is not None   # open() made it
         step = self.session.step(state, landed_state=self._landed_state if use_landed else None)
         self._last_t_us = t_us
         if step.ok:
@@ -704,7 +731,9 @@ class FlyDaemon:
             self._do(m.on_mission_done(now), now)
 
     def _flush_telemetry(self) -> None:
+        assert self._pending_tlm is not None   # every caller checks it first
         (state, step, stale), self._pending_tlm = self._pending_tlm, None
+        assert self.session is not None and self.link is not None   # open() made them
         values = self.session.sanm_values(state, step, stale)
         t_us = int(round(state.t_s * 1e6))
         fields = codec.debug_float_array_fields(t_us, layout.SANM_ARRAY_NAME, layout.SANM_ARRAY_ID,
@@ -712,6 +741,7 @@ class FlyDaemon:
         self.link.send_packet(_fast_pack(self.link.mav, codec.DEBUG_FLOAT_ARRAY_CLASS, fields))
         # low-rate NAMED_VALUE_FLOAT for ground stations (vehicle time)
         out, est = step.out, step.est
+        assert out is not None and est is not None   # a good step (only those are queued)
         self._recent.append((state.t_s, bool(out.saturated)))
         while self._recent and self._recent[0][0] < state.t_s - 1.0:
             self._recent.popleft()

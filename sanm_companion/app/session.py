@@ -26,6 +26,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -37,6 +38,7 @@ from sanm_companion.core.controller import make_controller
 from sanm_companion.core.errors import ControlInputError, ControlOutputError
 from sanm_companion.core.settings import SliceMask
 from sanm_companion.core.so3 import psi_R
+from sanm_companion.core.types import ControlOutput, TrajectorySample
 from sanm_companion.mavlink import layout
 from sanm_companion.metrics import StreamingMetrics, attitude_cos_sin
 
@@ -117,9 +119,9 @@ class Step:
 
     ok: bool
     command: np.ndarray
-    out: object = None
+    out: ControlOutput | None = None
     est: dict | None = None
-    ref: object = None
+    ref: TrajectorySample | None = None
     phase: str = ""
     controller: str = ""
     dt_s: float = math.nan
@@ -260,7 +262,7 @@ class ControlSession:
         # attitude the autopilot allocates (and the companion's M_d is not flown)
         self._judge_saturation = sp.ROTATIONAL_SLICES_ACT[cfg.output]
         self.counts = {"steps": 0, "skipped_input": 0, "fallbacks": 0}
-        self.reference = None
+        self.reference: tr.Trajectory | None = None
         self.kind = ""
         self.ground_ned_m: np.ndarray | None = None
         self.last_est: dict | None = None
@@ -273,7 +275,8 @@ class ControlSession:
         self._t_prev = math.nan
         self._metrics: dict[str, StreamingMetrics] = {}
         self._traj_window = (cfg.settle_s, float(mission.duration_s))
-        self._prev_sp = None   # attitude: (R_sp, t_s) of the last setpoint (its rate, "setpoint" feed-forward)
+        # attitude: (R_sp, t_s) of the last setpoint (its rate, "setpoint" feed-forward)
+        self._prev_sp: tuple[np.ndarray | None, float] | None = None
         self._nominal_mass = float(mission.nominal.mass_kg)
         self._nominal_J = mission.nominal.inertia_diag_kg_m2
 
@@ -342,7 +345,9 @@ class ControlSession:
         t_rel = float(state.t_s) - self._t0_s
         t_ref = t_rel if t_rel > 0.0 else 0.0
         ref_traj = self.reference
-        phase = SIM_PHASE if self.kind == TRAJECTORY else ref_traj.phase_at(t_ref)
+        assert ref_traj is not None   # begin_mission() above set it
+        # a mission or a landing (every kind but TRAJECTORY) flies a tr.Sequence
+        phase = SIM_PHASE if self.kind == TRAJECTORY else cast(tr.Sequence, ref_traj).phase_at(t_ref)
         if phase != self._phase:
             self._phase = phase
             events.append(PhaseChanged(phase, self.kind == LANDING))
@@ -428,6 +433,7 @@ class ControlSession:
             self._hold_since = t
             events.append(ReferenceDone())
         g = self.ground_ned_m
+        assert g is not None   # a hold ends only a mission or a landing, which set the ground point
         v = state.v_ned_m_s.tolist()
         on_ground = (abs(float(state.x_ned_m[2]) - float(g[2])) <= self.cfg.landed_tol_m
                      and math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) <= self.cfg.landed_speed_m_s)
@@ -484,9 +490,11 @@ class ControlSession:
         phase_code = layout.PHASE_CODES.get(step.phase, layout.PHASE_CODES[tr.TRAJECTORY])
         if stale:
             phase_code = layout.PHASE_CODES["fallback"]
-        return layout.sanm_values(state.t_s, step.ref, step.out, step.est,
+        out, est = step.out, step.est
+        assert out is not None and est is not None   # a good step has both
+        return layout.sanm_values(state.t_s, step.ref, out, est,
                                   layout.CONTROLLER_CODES[step.controller], phase_code, step.dt_s,
-                                  psi_R(state.R, step.out.R_c))
+                                  psi_R(state.R, out.R_c))
 
     def phase_metrics(self) -> dict:
         """Tracking metrics per phase (:data:`PHASE_ORDER`), as ``TrackingMetrics``."""

@@ -363,7 +363,7 @@ class _TlogSink:
         self.writer = TlogWriter(self.path)
         self.packer = TelemetryPacker()
         self.t_us = t_us
-        self.code = float(CONTROLLER_CODES[controller])
+        self.code = CONTROLLER_CODES[controller]
         self.n_rotors = n_rotors
         rate = scenario.control_rate_hz
         self.att_every = max(1, int(round(rate / ATTITUDE_LOG_RATE_HZ)))
@@ -401,7 +401,7 @@ class _TlogSink:
 
         dt = math.nan if self._t_prev is None else meas.t_s - self._t_prev
         self._t_prev = meas.t_s
-        code = self.code if controller is None else float(CONTROLLER_CODES[controller])
+        code = self.code if controller is None else CONTROLLER_CODES[controller]
         values = sanm_values(meas.t_s, ref, out, est, code, phase, dt, psi_R(meas.R, out.R_c))
         self._w("SANM", p.sanm(meas.t_s, values), stamp)
 

@@ -43,6 +43,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any, BinaryIO
 
 from sanm_companion.app.simulator import (
     BRIDGE_COMMAND,
@@ -163,17 +164,19 @@ class ArduPilotFlight:
         self.bridge_log, self.run_dir = self.out_dir / f"{tag}-sim-bridge.log", self.out_dir / f"{tag}-run"
         self.bin_log = self.out_dir / f"{tag}.BIN"
         self.daemon_log = self.out_dir / f"{tag}-daemon.log" if daemon_log else None
-        self._dlog = None
-        self.sitl = None
-        self.bridge = self.daemon = None
+        self._dlog: BinaryIO | None = None
+        self.sitl: ArduPilotSitl | None = None
+        self.bridge: subprocess.Popen[bytes] | None = None
+        self.daemon: subprocess.Popen[bytes] | None = None
         self.daemon_port: int | None = None
-        self._blog = None
+        self._blog: BinaryIO | None = None
         self._t0 = math.nan
-        self.result = {"daemon_code": None, "bridge_code": None, "ardupilot_code": None, "ardupilot_killed": False,
-                       "timed_out": False, "tlog": str(self.tlog), "summary_json": str(self.summary_json),
-                       "truth_log": str(self.truth), "bridge_log": str(self.bridge_log), "bin_log": None,
-                       "summary": None, "truth_phases": None, "build": self.build.label, "wall_s": 0.0,
-                       "instance": None, "ardupilot_error": None, "pids": {}}
+        self.result: dict[str, Any] = {
+            "daemon_code": None, "bridge_code": None, "ardupilot_code": None, "ardupilot_killed": False,
+            "timed_out": False, "tlog": str(self.tlog), "summary_json": str(self.summary_json),
+            "truth_log": str(self.truth), "bridge_log": str(self.bridge_log), "bin_log": None,
+            "summary": None, "truth_phases": None, "build": self.build.label, "wall_s": 0.0,
+            "instance": None, "ardupilot_error": None, "pids": {}}
 
     # ------------------------------------------------------------------ start
     def start(self) -> ArduPilotFlight:
@@ -212,6 +215,7 @@ class ArduPilotFlight:
             self.result["pids"]["bridge"] = self.bridge.pid
             self._wait_bridge_bound()
             self.sitl.start()
+            assert self.sitl.proc is not None   # start() started it (or raised)
             self.result["pids"]["ardupilot"] = self.sitl.proc.pid
             info = self.sitl.wait_ready(timeout_s=self.ready_timeout_s,
                                         connect_timeout_s=min(30.0, self.ready_timeout_s))
@@ -239,7 +243,7 @@ class ArduPilotFlight:
 
     def _wait_bridge_bound(self, timeout_s: float = 60.0) -> None:
         """Until the physics printed its banner (its port is bound); a bridge that exits is an error."""
-
+        assert self.bridge is not None   # start() made it just before
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
             text = self.bridge_log.read_text(errors="replace") if self.bridge_log.exists() else ""
@@ -255,8 +259,10 @@ class ArduPilotFlight:
     # ------------------------------------------------------------------ wait / close
     def wait(self, timeout_s: float, interrupted=()) -> int | None:
         """Wait for the daemon (forwarding each new entry of ``interrupted`` as SIGINT)."""
+        bridge, sitl = self.bridge, self.sitl
+        assert self.daemon is not None and bridge is not None and sitl is not None   # start() made them
         self.result["daemon_code"] = wait_for_daemon(
-            self.daemon, self._t0, timeout_s, lambda: self.bridge.poll() is None and self.sitl.running(),
+            self.daemon, self._t0, timeout_s, lambda: bridge.poll() is None and sitl.running(),
             self.result, interrupted)
         return self.result["daemon_code"]
 

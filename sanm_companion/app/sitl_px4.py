@@ -31,6 +31,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 from sanm_companion.app.simulator import (
     BRIDGE_COMMAND,
@@ -116,9 +117,10 @@ class Px4Flight:
         self.truth = self.out_dir / f"{tag}-truth.tlog"
         self.bridge_log, self.run_dir = self.out_dir / f"{tag}-sim-bridge.log", self.out_dir / f"{tag}-px4"
         self.ulog = self.out_dir / f"{tag}.ulg"
-        self.sitl = None
-        self.bridge = self.daemon = None
-        self._blog = None
+        self.sitl: Px4Sitl | None = None
+        self.bridge: subprocess.Popen[bytes] | None = None
+        self.daemon: subprocess.Popen[bytes] | None = None
+        self._blog: BinaryIO | None = None
         self._t0 = math.nan
         self.result = {"daemon_code": None, "bridge_code": None, "px4_code": None, "timed_out": False,
                        "tlog": str(self.tlog), "summary_json": str(self.summary_json), "truth_log": str(self.truth),
@@ -137,6 +139,7 @@ class Px4Flight:
                             speed_factor=None if self.realtime else self.speed)
         self.sitl.start()
         ports = self.sitl.ports
+        assert ports is not None   # start() chose the instance (or raised)
         bridge_cmd = [*BRIDGE_COMMAND, "--px4", "--px4-port", str(ports.sim_tcp),
                       "--scenario", str(self.path), "--truth-log", str(self.truth), "--truth-log-rate", "0",
                       "--px4-connect-timeout", "60"]
@@ -164,8 +167,10 @@ class Px4Flight:
 
     def wait(self, timeout_s: float, interrupted=()) -> int | None:
         """Wait for the daemon (forwarding each new entry of ``interrupted`` as SIGINT)."""
+        bridge, sitl = self.bridge, self.sitl
+        assert self.daemon is not None and bridge is not None and sitl is not None   # start() made them
         self.result["daemon_code"] = wait_for_daemon(
-            self.daemon, self._t0, timeout_s, lambda: self.bridge.poll() is None and self.sitl.running(),
+            self.daemon, self._t0, timeout_s, lambda: bridge.poll() is None and sitl.running(),
             self.result, interrupted)
         return self.result["daemon_code"]
 

@@ -25,6 +25,7 @@ that still cannot be flown is reported as ``status = "error"``; the others are k
 from __future__ import annotations
 
 import abc
+import logging
 import multiprocessing
 import os
 import platform
@@ -32,12 +33,16 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from typing import TYPE_CHECKING
 
 import numpy
 
 import sanm_companion
 from sanm_companion.eval.ray_head import LOOPBACK_ENV
 from sanm_companion.eval.runner import failure
+
+if TYPE_CHECKING:
+    from sanm_companion.eval.ray_head import LocalRayHead
 
 __all__ = ["Backend", "BackendError", "LocalBackend", "RayBackend", "BACKENDS", "make_backend",
            "worker_versions"]
@@ -211,7 +216,7 @@ class RayBackend(Backend):
         self.retries = int(retries)
         self.window = window
         self.check_versions = check_versions
-        self.head = None
+        self.head: LocalRayHead | None = None
         self._connected = False
         self.nodes: list[dict] = []
         self.cpus = 0
@@ -247,7 +252,7 @@ class RayBackend(Backend):
                     raise BackendError(f"could not start a local Ray cluster: {exc}") from None
             self.address = address
             try:
-                ray.init(address=address, logging_level="WARNING", log_to_driver=False,
+                ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False,
                          configure_logging=True)
             except Exception as exc:  # noqa: BLE001 - ConnectionError, ValueError, ...
                 raise BackendError(f"cannot connect to the Ray cluster at {address}: "

@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Load the suite, fly it, write the reports. Returns the exit code."""
     from sanm_companion.config.validate import ConfigError
-    from sanm_companion.eval.backends import BackendError, make_backend
+    from sanm_companion.eval.backends import BackendError, RayBackend, make_backend
     from sanm_companion.eval.report import write_all
     from sanm_companion.eval.runner import Progress, build_jobs, run_jobs
     from sanm_companion.eval.suite import load_suite
@@ -88,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         if backend_name == "ray":
+            assert isinstance(backend, RayBackend)  # what make_backend("ray") makes
             where = (f"Ray at {backend.address}" + (" (private, 127.0.0.1)" if backend.head is not None else "")
                      + f", {backend.cpus} CPU(s) on {len(backend.nodes) or '?'} node(s)")
         else:

@@ -73,11 +73,12 @@ def _solve(a: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     if saa > 0.0:  # eps = 0
         cands.append((max(say / saa, 0.0), 0.0))
     cands.append((0.0, max(sy / n, 0.0)))  # alpha = 0
-    best = None
+    best: tuple[float, float, float] | None = None
     for alpha, eps in cands:
         sse = syy + alpha * alpha * saa + eps * eps * n - 2 * alpha * say - 2 * eps * sy + 2 * alpha * eps * sa
         if best is None or sse < best[0]:
             best = (max(sse, 0.0), alpha, eps)
+    assert best is not None  # cands always holds the alpha = 0 candidate
     return best
 
 

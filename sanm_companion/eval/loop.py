@@ -62,7 +62,7 @@ class RecordedRun:
     min_estimates: dict
     final_estimates: dict
     sim_time_s: float
-    estimate_bound_share: dict = None
+    estimate_bound_share: dict | None = None
 
     @property
     def diverged(self) -> bool:

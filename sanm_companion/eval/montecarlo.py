@@ -197,10 +197,13 @@ class Distribution:
     def draw(self, rng: np.random.Generator) -> float | int:
         """One draw from ``rng`` (a ``numpy.random.Generator``)."""
         if self.kind == "uniform":
+            assert self.low is not None and self.high is not None  # set for this kind (_distribution)
             return float(rng.uniform(self.low, self.high))
         if self.kind == "log-uniform":
+            assert self.low is not None and self.high is not None  # set for this kind (_distribution)
             return float(math.exp(rng.uniform(math.log(self.low), math.log(self.high))))
         if self.kind == "normal":
+            assert self.mean is not None and self.std is not None  # set for this kind (_distribution)
             lo = -math.inf if self.low is None else self.low
             hi = math.inf if self.high is None else self.high
             for _ in range(MAX_REJECTIONS):
@@ -216,6 +219,7 @@ class Distribution:
     def support(self) -> tuple[float, float]:
         """Smallest and largest value a draw can take (inf for an untruncated normal)."""
         if self.kind in ("uniform", "log-uniform"):
+            assert self.low is not None and self.high is not None  # set for these kinds (_distribution)
             return float(self.low), float(self.high)
         if self.kind == "normal":
             return (-math.inf if self.low is None else self.low, math.inf if self.high is None else self.high)
@@ -371,6 +375,8 @@ def _normal_mass(mean: float, std: float, lo: float, hi: float) -> float:
 
 def _distribution(p: Table) -> Distribution:
     kind = p.str("dist", choices=DISTRIBUTIONS)
+    low: float | None  # None: a normal not truncated on that side
+    high: float | None
     if kind in ("uniform", "log-uniform"):
         lo_open = kind == "log-uniform"
         low = p.float("low", lo=0.0 if lo_open else None, lo_open=lo_open)
@@ -493,14 +499,14 @@ def parse_monte_carlo(m: Table, controllers: tuple, duration: float | None, here
     ptabs = m.sections("parameters")
     if not ptabs:
         raise m.error("parameters", "expected at least one [[...parameters]] entry")
-    params = []
+    plist: list[Parameter] = []
     for pt in ptabs:
         par = _parameter(pt, base_data, label)
-        if par.key in {q.key for q in params}:
+        if par.key in {q.key for q in plist}:
             raise pt.error("key", f"{par.key!r} is drawn twice")
-        params.append(par)
+        plist.append(par)
     m.done()
-    params = tuple(params)
+    params = tuple(plist)
     draws = draw_all(seed, samples, params)
     seeds = tuple(sample_seed(seed, i) if per_sample else base.seed for i in range(samples))
 

@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import IO
 
 __all__ = ["LocalRayHead", "RayHeadError", "descendants", "free_port", "LOOPBACK_ENV"]
 
@@ -119,7 +120,7 @@ class LocalRayHead:
         self.proc: subprocess.Popen | None = None
         self.temp_dir: str | None = None
         self.address: str | None = None
-        self._log = None
+        self._log: IO[bytes] | None = None
 
     def __enter__(self) -> LocalRayHead:
         self.start()

@@ -19,7 +19,7 @@ import json
 import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -47,7 +47,7 @@ LOST_ATTITUDE_DEG = 90.0
 bound; the summary counts such runs and the "no divergence" target fails on them."""
 
 
-def _finite(x) -> bool:
+def _finite(x) -> TypeGuard[float]:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
@@ -76,7 +76,7 @@ def _monitor_rungs(r: dict) -> int:
 
 def _bound_share_mean(runs: list[dict]) -> dict | None:
     """Mean over runs of each estimate family's largest per-axis share of steps on a bound."""
-    shares = [r.get("estimate_bound_share") for r in runs if r.get("estimate_bound_share")]
+    shares = [sh for r in runs if (sh := r.get("estimate_bound_share"))]
     if not shares:
         return None
     return {k: float(np.mean([max(sh[k]) for sh in shares])) for k in shares[0]}
@@ -158,7 +158,7 @@ def summarize(suite, results: list[dict]) -> dict:
         ``epsilon_vs_neurons``, ``long`` (list), ``targets`` (list of checks) and
         ``counts``. RMSE and maximum error are in m.
     """
-    by_file = {str(p): n for p, n in zip(suite.scenarios, suite.scenario_names, strict=True)}
+    by_file: dict[str | None, str] = {str(p): n for p, n in zip(suite.scenarios, suite.scenario_names, strict=True)}
     variants = [v.name for v in suite.controllers]
     ref = suite.reference
     scen = _scenario_stats(suite, results, by_file, variants, ref)

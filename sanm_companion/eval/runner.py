@@ -18,7 +18,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -144,7 +144,7 @@ def execute(job: Job) -> dict:
 
 def _head(job: Job) -> dict:
     """The identity of a job's flight, as every result (and every failure record) starts."""
-    head = {"kind": job.kind, "controller": job.variant, "seed": job.seed,
+    head: dict[str, Any] = {"kind": job.kind, "controller": job.variant, "seed": job.seed,
             "scenario_file": job.scenario, "name": job.name, "delay_s": job.delay_s}
     if job.kind == "mc":
         head["sample"] = job.sample
@@ -171,6 +171,7 @@ def mc_scenario(job: Job):
     except ConfigError as exc:
         drawn = ", ".join(f"{k} = {v!r}" for k, v in job.params)
         raise ValueError(f"sample {job.sample}: drawn {drawn} refused by the scenario loader: {exc}") from None
+    assert job.seed is not None  # every "mc" job has one (build_jobs)
     return dataclasses.replace(scn, seed=int(job.seed))
 
 
@@ -180,8 +181,10 @@ def _execute(job: Job) -> dict:
         if job.kind == "mc":
             scn = mc_scenario(job)
         else:
+            assert job.seed is not None  # every "suite" and "delay" job has one (build_jobs)
             scn = dataclasses.replace(load_scenario(scenario_path(job.scenario)), seed=int(job.seed))
         if job.kind == "delay":
+            assert job.delay_s is not None  # every "delay" job has one (build_jobs)
             scn = dataclasses.replace(scn, actuator_delay_s=float(job.delay_s))
         cfg = variant.configure(scn.controller_config, scn.actuator_delay_s)
         # the monitor observes: the numbers stay each controller's own, its events are counted
@@ -205,6 +208,7 @@ def _execute(job: Job) -> dict:
         if rec.diverged:
             out["fit"] = None
             return out
+        assert job.step_time_s is not None  # every "convergence" job has one (build_jobs)
         fit = fit_step_response(rec.t_s, rec.e_x_m, float(job.step_time_s), job.peak_window_s)
         out["fit"] = {k: _num(v) for k, v in fit.as_dict().items()}
         norm = np.linalg.norm(rec.e_x_m, axis=1)
@@ -215,6 +219,7 @@ def _execute(job: Job) -> dict:
                          "e_norm_m": norm[::every].round(6).tolist()}
         return out
     if job.kind == "long":
+        assert job.seed is not None and job.noise is not None  # every "long" job has both (build_jobs)
         scn = dataclasses.replace(_job_scenario(job, "long.scenario"), seed=int(job.seed))
         noise = StateNoise(**job.noise)
         rec = fly_recorded(scn, variant.law, variant.configure(scn.controller_config),
@@ -352,4 +357,4 @@ def run_jobs(jobs: list[Job], n_jobs: int = 1, progress: Progress | None = None,
     missing = [i for i, r in enumerate(results) if r is None]
     if missing:
         raise RuntimeError(f"backend {backend.name} returned no result for {len(missing)} job(s)")
-    return results  # type: ignore[return-value]
+    return [r for r in results if r is not None]   # all of them: none is missing

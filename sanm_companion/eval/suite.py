@@ -317,6 +317,7 @@ def _scenario_list(t: Table, has_mc: bool, here: Path) -> tuple[list, list, dict
     names and loaded scenarios by name; a name twice is refused."""
 
     raw = t.raw("scenarios", None) if has_mc else t.raw("scenarios")
+    refs: list[str] | None
     if raw is None:                       # a Monte-Carlo-only suite
         refs, keys = [], []
     elif raw == "all":
@@ -324,6 +325,7 @@ def _scenario_list(t: Table, has_mc: bool, here: Path) -> tuple[list, list, dict
         keys = [f"scenarios ('all': {r})" for r in refs]
     else:
         refs = _str_list(t, "scenarios")
+        assert refs is not None  # "scenarios" is present: _str_list returns None only for an absent key
         keys = [f"scenarios[{i}]" for i in range(len(refs))]
     paths, names, loaded = [], [], {}
     for key, ref in zip(keys, refs, strict=True):
@@ -339,6 +341,7 @@ def _scenario_list(t: Table, has_mc: bool, here: Path) -> tuple[list, list, dict
 def _named_scenarios(t: Table, key: str, loaded: dict, names: list) -> list:
     """An optional list of the suite's scenario names (``disturbance_scenarios``, ...)."""
     chosen = _str_list(t, key, []) if t.has(key) else []
+    assert chosen is not None  # _str_list returns None only for an absent key with default None
     for i, d in enumerate(chosen):
         if d not in loaded:
             raise t.error(f"{key}[{i}]", f"{d!r} is not one of the suite's scenarios "

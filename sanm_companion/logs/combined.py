@@ -40,15 +40,15 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from sanm_companion.logs.reader import NotATlogError, read_tlog
+from sanm_companion.logs.reader import NotATlogError, Tlog, read_tlog
 from sanm_companion.logs.summary import SANM_KEY, TRUTH_KEY, _f, _n, format_summary, summarize
 from sanm_companion.logs.truth_score import origin_offset_ned_m
-from sanm_companion.logs.ulog import is_ulog, read_ulog
+from sanm_companion.logs.ulog import ULogFlight, is_ulog, read_ulog
 from sanm_companion.logs.ulog_summary import format_ulog_summary, summarize_ulog
 from sanm_companion.mavlink import layout
 
@@ -164,6 +164,7 @@ def _against_truth(truth, sanm, pos_t: np.ndarray | None, pos_x: np.ndarray | No
         o = np.argsort(s_t, kind="stable")
         offset, offset_src = origin_offset_ned_m(tt, xt, s_t[o], s_x[o]), "the controller's first step"
     elif pos_t is not None and len(pos_t):
+        assert pos_x is not None  # given with pos_t (summarize_flight)
         o = np.argsort(pos_t, kind="stable")
         offset, offset_src = origin_offset_ned_m(tt, xt, pos_t[o], pos_x[o]), pos_src
     out["origin_offset_ned_m"] = [float(v) for v in offset]
@@ -190,6 +191,7 @@ def _against_truth(truth, sanm, pos_t: np.ndarray | None, pos_x: np.ndarray | No
     else:
         out["true_tracking_error"] = None
     if pos_t is not None and len(pos_t):
+        assert pos_x is not None  # given with pos_t (summarize_flight)
         xe = _interp_rows(pos_t, pos_x, tt)
         out["position_estimate_error"] = {**_err_stats(xe - xt), "estimate": pos_src}
     else:
@@ -198,6 +200,7 @@ def _against_truth(truth, sanm, pos_t: np.ndarray | None, pos_x: np.ndarray | No
 
 
 def _read(path: str, gap_factor: float):
+    log: Tlog | ULogFlight
     if is_ulog(path):
         log = read_ulog(path)
         return log, summarize_ulog(log, gap_factor)
@@ -239,6 +242,7 @@ def summarize_flight(paths: Sequence[str], truth: str | None = None, gap_factor:
     ulogs = [(lg, s) for lg, s in logs if s.get("format") == "ulog"]
     alignment: dict[str, Any] = {"time_base": TIME_BASE, "logs": []}
     timeline = []
+    fmap: Callable[[float], float] | None
     for log, s in logs:
         if s["format"] == "ulog":
             entry = {"file": log.path, "format": "ulog", "method": "timestamps are the vehicle's clock"}

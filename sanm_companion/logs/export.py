@@ -152,6 +152,7 @@ def _write_csv(rows: list, counts: dict[str, int], out: str | None, stdout: Text
     if len(counts) == 1:
         targets[next(iter(counts))] = out
     else:
+        assert out is not None  # export() refuses several CSV types without out
         stem, ext = os.path.splitext(out)
         for k in counts:
             targets[k] = f"{stem}.{k}{ext or '.csv'}"

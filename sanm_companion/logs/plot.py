@@ -40,6 +40,7 @@ import numpy as np
 
 from sanm_companion.logs.reader import Tlog
 from sanm_companion.logs.summary import SANM_KEY, TRUTH_KEY, attitude_angle_from_psi_rad, summarize
+from sanm_companion.logs.ulog import ULogFlight
 from sanm_companion.logs.ulog_summary import attitude_error_deg, summarize_ulog
 
 __all__ = ["plot_flight", "PANEL_TITLES"]
@@ -87,7 +88,7 @@ def _marks(ax, modes, tf, label: bool):
                     fontsize=7, color="0.3")
 
 
-def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
+def plot_flight(tlog: Tlog | ULogFlight, out: str | os.PathLike, summary: dict | None = None,
                 dpi: int = 110):
     """Render the flight figure to ``out`` (format from the suffix, e.g. .png/.pdf/.svg).
 
@@ -103,7 +104,7 @@ def plot_flight(tlog: Tlog, out: str | os.PathLike, summary: dict | None = None,
     from matplotlib.figure import Figure
 
     if summary is None:
-        summary = summarize_ulog(tlog) if getattr(tlog, "kind", "tlog") == "ulog" else summarize(tlog)
+        summary = summarize_ulog(tlog) if isinstance(tlog, ULogFlight) else summarize(tlog)
     s = summary
     veh = tuple(s["vehicle"]) if s["vehicle"] else (None, None)
     comp = tuple(s["companion"]) if s["companion"] else (None, None)

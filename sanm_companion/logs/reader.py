@@ -508,6 +508,7 @@ class _Framer:
             if ref_ts is None:
                 ref_ts = ts
             elif st == "jump":
+                assert last_ts is not None  # _try answers "jump" only after a first stamp
                 rep.clock_jumps.append((rec.offset, (ts - last_ts) * 1e-6))
                 ref_ts = ts
             else:
@@ -545,9 +546,10 @@ class _Framer:
         """The relative time (s) a record ``d`` us after the reference stamp adds (0 for a step
         back, counted), or None for an outlier (counted; the reference stays)."""
         if d > _OUTLIER_US or d < -_OUTLIER_US:
-            d = self._unless_outlier(rec, d, end, ref_ts)
-            if d is None:
+            kept = self._unless_outlier(rec, d, end, ref_ts)
+            if kept is None:
                 return None
+            d = kept
         if d < 0:
             self._note_backward_step(rec, d)
             return 0.0

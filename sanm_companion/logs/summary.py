@@ -225,7 +225,7 @@ class _Metrics:
 class _Tracking:
     """SANM rows of one source: metrics overall and per phase, the last row."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         off = {name: (k, n) for name, (k, n) in _sanm_offsets().items()}
         self.i_t = off["t_s"][0]
         self.i_ex = off["e_x_m"][0]
@@ -332,7 +332,7 @@ class _Matcher:
         if self.k0 is not None and k >= self.k0 and len(self.missing_at) < _LISTED:
             self.missing_at.append((k, t_rel))
 
-    def setpoint(self, t_rel: float, stamp: int | None) -> None:
+    def setpoint(self, t_rel: float, stamp: int) -> None:
         self.n_sps += 1
         if self.k0 is None:
             self.k0 = max(self.n_states - 1, 0)
@@ -398,11 +398,13 @@ def _ns(x):
 class _StateStream:
     """One source's ODOMETRY or LOCAL_POSITION_NED stream (stamps in integer units)."""
 
+    first: int                                   # the first stamp; the first add() sets it
+    last: int                                    # the newest stamp; every add() sets it
+
     def __init__(self, key: str, stamp: str, scale: float, source: tuple[int, int], gap_factor: float):
         self.key, self.stamp, self.scale, self.source = key, stamp, scale, source
         self.gap_factor = gap_factor
         self.n = 0
-        self.first = self.last = None
         self.t_rel_first = self.t_rel_last = 0.0
         self.non_monotonic = 0
         self.steps: Counter = Counter()          # positive stamp steps, stamp units
@@ -447,7 +449,7 @@ class _StateStream:
         if ms and self.key == "ODOMETRY":
             self.echo.coarsen(1000)
 
-    def setpoint(self, t_rel: float, stamp: int | None) -> None:
+    def setpoint(self, t_rel: float, stamp: int) -> None:
         self.echo.setpoint(t_rel, stamp)
         self.order.setpoint(t_rel, stamp)
 
@@ -464,6 +466,7 @@ class _StateStream:
             out.update(nominal_period_s=None, rate_hz=None, gaps=[], n_gaps=0, longest_gap_s=None)
             return out
         period = counter_quantile(self.steps, 0.5)
+        assert period is not None  # steps is not empty
         thr = self.gap_factor * period
         n_gaps = sum(c for d, c in self.steps.items() if d > thr)
         gaps = [c for c in self.candidates if c[0] > thr][:MAX_EVENTS]
@@ -571,6 +574,7 @@ class _Summarizer:
         if self.sp_n == 0:
             self.sp_first = t
         else:
+            assert self.sp_prev_t is not None  # the first setpoint set it
             self.sp_intervals[int(round((t - self.sp_prev_t) * 1e9))] += 1
         self.sp_prev_t = t
         self.sp_last = t
@@ -644,6 +648,7 @@ class _Summarizer:
                 del self._open_chunks[next(iter(self._open_chunks))]
 
     def _command(self, r: Record, src, t: float) -> None:
+        e: dict[str, Any] | None
         m = r.msg
         if m is None:
             return
@@ -686,10 +691,10 @@ class _Summarizer:
         for (sy, co, mid), (n, t0, t1) in self.per.items():
             name = message_name(mid) if mid >= 0 else f"UNKNOWN_{-mid - 1}"
             rows.append((f"{sy}/{co}", name, n, t0, t1))
-        for src, name, n, t0, t1 in sorted(rows):
+        for src_label, name, n, t0, t1 in sorted(rows):
             counts[name] = counts.get(name, 0) + n
             rate = (n - 1) / (t1 - t0) if n > 1 and t1 > t0 else None
-            by_source.setdefault(src, {})[name] = {"count": n, "rate_hz": _f(rate)}
+            by_source.setdefault(src_label, {})[name] = {"count": n, "rate_hz": _f(rate)}
             if rate is not None:
                 rates[name] = (rates.get(name) or 0.0) + rate
             else:
@@ -760,6 +765,7 @@ class _Summarizer:
             "per_phase": {phase_names.get(c, f"phase{c}"): _clean(m.as_dict()) for c, m in tr.per_phase.items()},
             "attitude_error": "angle of R_c^T R from psi_R, deg",
         }
+        assert tr.last is not None  # n > 0: add() set it
         last = layout.unpack(layout.SANM_ARRAY_ID, tr.last)
         est: dict[str, Any] = {"available": True, "t_s": _f(last["t_s"]), "fields": estimate_fields()}
         for name in est["fields"]:
@@ -790,6 +796,8 @@ class _Summarizer:
                     "reason": "no SET_ACTUATOR_CONTROL_TARGET or SET_ATTITUDE_TARGET in the log"}
         n = self.sp_n
         comp = self.companion
+        # a counted setpoint came from the companion and fixed the setpoint type (add)
+        assert comp is not None and self.sp_type is not None
         iv = self.sp_intervals
         out: dict[str, Any] = {
             "available": True, "type": _SETPOINT_TYPES[self.sp_type], "source": [comp[0], comp[1]], "n": n,

@@ -378,11 +378,14 @@ class ULogFlight:
                     t1 = b if t1 is None else max(t1, b)
         self.t0_us = t0
         self.t1_us = t1
-        self._tables: dict[tuple, Table] = {}
+        self._tables: dict[str, Table] = {}
 
     @property
     def duration_s(self) -> float:
-        return 0.0 if self.t0_us is None else (self.t1_us - self.t0_us) * 1e-6
+        if self.t0_us is None:
+            return 0.0
+        assert self.t1_us is not None  # set together with t0_us (__init__)
+        return (self.t1_us - self.t0_us) * 1e-6
 
     def topics(self) -> list[tuple[str, int]]:
         """``(topic, multi_id)`` present, sorted."""
@@ -452,13 +455,13 @@ class _ColumnTable(Table):
         self.key = key
         self.columns = columns
         self._n = len(next(iter(columns.values()))) if columns else 0
-        self._rows = None
+        self._rows: list[dict] | None = None
 
     def __len__(self) -> int:
         return self._n
 
     @property
-    def rows(self) -> list[dict]:
+    def rows(self) -> list[dict]:  # type: ignore[override]  # built on first read; Table sets it in __init__
         if self._rows is None:
             self._rows = [{k: (tuple(float(x) for x in v[i]) if v.ndim == 2 else v[i].item())
                            for k, v in self.columns.items()} for i in range(self._n)]

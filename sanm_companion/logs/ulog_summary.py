@@ -95,7 +95,8 @@ def _modes(flight: ULogFlight) -> list[dict]:
     if d is None or "nav_state" not in d or "arming_state" not in d:
         return []
     t0 = flight.t0_us or 0
-    out, prev = [], None
+    out: list[dict] = []
+    prev: tuple | None = None
     for ts, nav, arm in zip(d["timestamp"].tolist(), d["nav_state"].tolist(), d["arming_state"].tolist(), strict=True):
         cur = (arm == ARMING_STATE_ARMED, nav)
         if cur != prev:
@@ -127,6 +128,7 @@ def _tracking(flight: ULogFlight) -> tuple[dict, dict]:
         "per_phase": {phase_names.get(c, f"phase{c}"): _clean(m.as_dict()) for c, m in tr.per_phase.items()},
         "attitude_error": "angle of R_c^T R from psi_R, deg",
     }
+    assert tr.last is not None  # the table has rows: add() set it
     last = layout.unpack(layout.SANM_ARRAY_ID, tr.last)
     est: dict[str, Any] = {"available": True, "t_s": _f(last["t_s"]), "fields": estimate_fields()}
     for name in est["fields"]:
@@ -231,12 +233,14 @@ def summarize_ulog(flight: ULogFlight, gap_factor: float = 3.0) -> dict:
     topics = {}
     for name, mid in flight.topics():
         d = flight.raw(name, mid)
+        assert d is not None  # a topic topics() lists
         ts = d["timestamp"] * 1e-6 if "timestamp" in d else np.array([])
         topics[name if mid == 0 else f"{name}.{mid}"] = {"count": int(len(ts)), "rate_hz": _f(_rate(ts))}
     arrays: dict[str, int] = {}
     for name, mid in flight.topics():
         if name == "debug_array":
             d = flight.raw(name, mid)
+            assert d is not None  # a topic topics() lists
             for aid, label in zip(d["id"].tolist(), _char_column(d, "name").tolist(), strict=True):
                 key = label if (aid, label) in ((layout.SANM_ARRAY_ID, "SANM"), (layout.TRUTH_ARRAY_ID, "TRUTH")) \
                     else f"{label}#{aid}"

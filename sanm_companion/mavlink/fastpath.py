@@ -119,7 +119,7 @@ class _Spec:
     __slots__ = ("cls", "msg_id", "crc_extra", "crc_extra_b", "unpacker", "size", "fieldnames",
                  "wire_plan", "base", "has_char", "_values", "fields_dict", "pack_names")
 
-    def __init__(self, cls):
+    def __init__(self, cls) -> None:
         self.cls = cls
         self.msg_id = cls.id
         self.crc_extra = cls.crc_extra

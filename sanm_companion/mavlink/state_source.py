@@ -82,7 +82,7 @@ class StateSource:
             raise ValueError(f"velocity_bias_tau_s must be >= 0, got {velocity_bias_tau_s!r}")
         self.velocity_bias_tau_s = float(velocity_bias_tau_s)
         self.velocity_bias_ned_m_s = np.zeros(3)
-        self._raw_prev = None   # (t_s, x, v) of the last state as received
+        self._raw_prev: tuple[float, np.ndarray, np.ndarray] | None = None   # (t_s, x, v) of the last state as received
         self.kind = kind
         self.message_types = STATE_KINDS[kind]
         self.system = system
@@ -94,7 +94,7 @@ class StateSource:
         self.last: VehicleState | None = None
         self.last_wall_s = float("nan")
         self.last_error = ""
-        self._times = deque(maxlen=rate_window)
+        self._times: deque[float] = deque(maxlen=rate_window)
         self._pos = None   # the newest unpaired LOCAL_POSITION_NED
         self._att = None   # the newest unpaired ATTITUDE_QUATERNION
 
@@ -115,9 +115,10 @@ class StateSource:
             if kind == "ODOMETRY":
                 state = codec.odometry_to_state(msg)
             else:
-                state = self._pair(kind, msg)
-                if state is None:
+                paired = self._pair(kind, msg)
+                if paired is None:
                     return None
+                state = paired
         except codec.CodecError as exc:
             self.n_rejected += 1
             self.last_error = str(exc)

@@ -105,7 +105,7 @@ class TransportError(OSError):
 class _Poller:
     """An epoll set with registration bookkeeping (the transport's one descriptor)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.ep = select.epoll()
         self.events: dict[int, int] = {}
 

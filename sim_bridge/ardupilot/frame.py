@@ -127,7 +127,8 @@ def quad_x_rotor_order(vehicle: VehicleParams) -> tuple[int, int, int, int]:
                              f"{motor} is ({angle_deg:+g} deg) but spins {rotors[i].spin}, ArduCopter's "
                              f"motor {motor} spins {spin}")
         order.append(i)
-    return tuple(order)  # type: ignore[return-value]
+    m1, m2, m3, m4 = order
+    return m1, m2, m3, m4
 
 
 def rotor_commands(pwm_us: Sequence[int], order: Sequence[int], setup: MotorSetup,

@@ -48,6 +48,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO, TypedDict
 
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
@@ -97,7 +98,10 @@ class ArduPilotBuild:
 
 def _version_of(path: Path) -> tuple[int, int, int] | None:
     m = _VERSION_RE.search(str(path))
-    return tuple(int(g) for g in m.groups()) if m else None  # type: ignore[return-value]
+    if m is None:
+        return None
+    major, minor, patch = (int(g) for g in m.groups())
+    return major, minor, patch
 
 
 def _is_tarball(p: Path) -> bool:
@@ -254,6 +258,15 @@ class ReadyInfo:
     statustexts: tuple[str, ...]
 
 
+class _ReadyState(TypedDict):
+    """What :meth:`ArduPilotSitl.wait_ready` has seen so far."""
+
+    ekf: int | None         # the last EKF_STATUS_REPORT flags
+    fix: int | None         # the last GPS_RAW_INT fix type
+    prearm: bool            # SYS_STATUS: the pre-arm checks pass
+    t: float                # ArduPilot's boot clock, s
+
+
 class _Mavlink:
     """A minimal MAVLink client over one TCP socket (no threads, bounded waits)."""
 
@@ -320,7 +333,7 @@ class ArduPilotSitl:
         self.returncode: int | None = None
         self.killed = False
         self._lock_fd: int | None = None
-        self._out = None
+        self._out: BinaryIO | None = None    # SITL's output file while it runs
 
     # ------------------------------------------------------------------ addresses
     @property
@@ -374,7 +387,7 @@ class ArduPilotSitl:
             ArduPilotError: the given instance's ports are busy or locked, or none is free.
         """
         if self._lock_fd is not None:
-            return self.instance  # type: ignore[return-value]
+            return self._need_instance()   # reserved already
         candidates = [self.instance] if self.instance is not None else range(first, last + 1)
         for n in candidates:
             fd = self._try_lock(n)
@@ -406,7 +419,9 @@ class ArduPilotSitl:
 
     def _resolve_build(self) -> ArduPilotBuild:
         if self.build is None:
-            self.build = find_ardupilot_builds(self._build_arg)[0]
+            arg = self._build_arg
+            assert not isinstance(arg, ArduPilotBuild)      # the constructor made that self.build
+            self.build = find_ardupilot_builds(arg)[0]
         return self.build
 
     def command(self) -> list[str]:
@@ -415,9 +430,9 @@ class ArduPilotSitl:
         Raises:
             ArduPilotError: the build given as a path is wrong.
         """
-        self._resolve_build()
+        build = self._resolve_build()
         lat, lon, alt = self.home
-        return [str(self.build.binary), "--model", "JSON", "--speedup", f"{self.speedup:g}",
+        return [str(build.binary), "--model", "JSON", "--speedup", f"{self.speedup:g}",
                 "-I", str(self._need_instance()), "--wipe",
                 "--home", f"{lat:.7f},{lon:.7f},{alt:.2f},{self.home_yaw_deg:.1f}",
                 "--defaults", str(self.run_dir / "sanm.parm"),
@@ -433,18 +448,18 @@ class ArduPilotSitl:
         """
         if self.proc is not None:
             raise RuntimeError("ArduPilotSitl already started")
-        self._resolve_build()
+        build = self._resolve_build()
         self.reserve()
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self.log_dir.mkdir(exist_ok=True)
-            (self.run_dir / "sanm.parm").write_text(parameter_file_text(self.params, self.build.label))
+            (self.run_dir / "sanm.parm").write_text(parameter_file_text(self.params, build.label))
             self._out = open(self.output_path, "wb")  # noqa: SIM115  ArduPilot's output while it runs; closed in stop()
             self.proc = subprocess.Popen(self.command(), cwd=self.run_dir, stdin=subprocess.DEVNULL,
                                          stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
         except OSError as exc:
             self.stop()
-            raise ArduPilotError(f"cannot start ArduPilot SITL {self.build.binary}: {exc.strerror or exc}") from None
+            raise ArduPilotError(f"cannot start ArduPilot SITL {build.binary}: {exc.strerror or exc}") from None
 
     def _tail(self) -> str:
         try:
@@ -485,7 +500,7 @@ class ArduPilotSitl:
         texts: list[str] = []
         try:
             hb = None
-            state = {"ekf": None, "fix": None, "prearm": False, "t": 0.0}
+            state: _ReadyState = {"ekf": None, "fix": None, "prearm": False, "t": 0.0}
             hb_deadline = min(deadline, t0 + connect_timeout_s)
             requested = False
             while True:
@@ -511,15 +526,15 @@ class ArduPilotSitl:
                         link.send(link.mav.command_long_encode(1, 1, apm.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                                msg_id, 200000, 0, 0, 0, 0, 0))
                     requested = True
-                ekf = state["ekf"]
+                ekf, fix = state["ekf"], state["fix"] or 0
                 if (hb is not None and ekf is not None and ekf & EKF_READY_FLAGS == EKF_READY_FLAGS
-                        and not ekf & EKF_BAD_FLAGS and (state["fix"] or 0) >= 3 and state["prearm"]):
-                    return ReadyInfo(state["t"], time.monotonic() - t0, ekf, state["fix"], tuple(texts))
+                        and not ekf & EKF_BAD_FLAGS and fix >= 3 and state["prearm"]):
+                    return ReadyInfo(state["t"], time.monotonic() - t0, ekf, fix, tuple(texts))
         finally:
             link.close()
 
     @staticmethod
-    def _note_ready_message(m, hb, state: dict, texts: list[str]):
+    def _note_ready_message(m, hb, state: _ReadyState, texts: list[str]):
         """wait_ready: one message into ``state`` (ArduPilot's clock, EKF flags, GPS fix,
         pre-arm health) or ``texts``; returns the HEARTBEAT seen so far (``m`` if it is
         ArduPilot's)."""
@@ -539,7 +554,7 @@ class ArduPilotSitl:
         return hb
 
     @staticmethod
-    def _missing(state: dict, texts: list[str]) -> str:
+    def _missing(state: _ReadyState, texts: list[str]) -> str:
         parts = []
         ekf = state["ekf"]
         if ekf is None:

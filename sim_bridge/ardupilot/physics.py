@@ -103,7 +103,7 @@ class ArduPilotPhysics:
     def __init__(self, options: PhysicsOptions):
         self.opt = options
         self.stats = {k: 0 for k in self.STAT_KEYS}
-        self.quad = None
+        self.quad: JSBSimQuad | None = None
         self.sock: socket.socket | None = None
         self.truth_log: TruthLog | None = None
         self.stop_reason = ""
@@ -165,11 +165,12 @@ class ArduPilotPhysics:
     def _new_quad(self) -> None:
         if self.quad is not None:
             self.quad.close()
-        self.quad = JSBSimQuad(self.vehicle_params, self._disturbances, physics_rate_hz=self.physics_hz,
-                               seed=self._seed, initial_position_ned_m=self._x0, initial_yaw_rad=self._yaw0,
-                               on_ground=True)
-        self.quad.start()
-        self.truth = self.quad.truth()
+        quad = JSBSimQuad(self.vehicle_params, self._disturbances, physics_rate_hz=self.physics_hz,
+                          seed=self._seed, initial_position_ned_m=self._x0, initial_yaw_rad=self._yaw0,
+                          on_ground=True)
+        self.quad = quad
+        quad.start()
+        self.truth = quad.truth()
 
     def close(self) -> None:
         """Close the socket, the log and JSBSim (idempotent)."""
@@ -198,6 +199,7 @@ class ArduPilotPhysics:
     @property
     def address(self) -> tuple[str, int]:
         """The bound (host, port)."""
+        assert self.sock is not None, "ArduPilotPhysics.open() first"
         return self.sock.getsockname()
 
     def _reply(self) -> bytes:
@@ -245,8 +247,11 @@ class ArduPilotPhysics:
                 print(f"sim-bridge: SITL asks for {pkt.frame_rate_hz} Hz frames, the physics steps at "
                       f"{self.physics_hz:g} Hz (set SIM_RATE_HZ {self.physics_hz:g}); ArduPilot follows "
                       "the physics clock either way", file=sys.stderr)
-        self.quad.step(rotor_commands(pkt.pwm_us, self.rotor_order, self.opt.motor_setup, self.n_rotors), 1)
-        self.truth = self.quad.truth()
+        quad = self.quad
+        assert quad is not None     # open() made it (and _last_sender, read above)
+        cmd = rotor_commands(pkt.pwm_us, self.rotor_order, self.opt.motor_setup, self.n_rotors)
+        quad.step(cmd, 1)
+        self.truth = quad.truth()
         self.stats["frames"] += 1
         self._last_reply = self._reply()
         if self.truth_log is not None and self.truth_log.offer(self.t_s, self.truth):
@@ -259,6 +264,7 @@ class ArduPilotPhysics:
             raise RuntimeError("ArduPilotPhysics.open() first")
         o = self.opt
         sock = self.sock
+        assert sock is not None     # open() made it; close() clears _opened with it
         last_rx = time.monotonic()
         while True:
             if should_stop():
@@ -297,7 +303,7 @@ class ArduPilotPhysics:
     # ================================================================ report
     def stats_report(self) -> dict:
         """Counters plus the current state summary."""
-        out = dict(self.stats)
+        out: dict[str, object] = dict(self.stats)
         if self.quad is not None and self.quad.started:
             out.update(t_s=round(self.t_s, 6), x_ned_m=[round(float(c), 4) for c in self.truth.x_ned_m])
         return out

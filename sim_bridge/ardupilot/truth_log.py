@@ -14,6 +14,7 @@ always written); ``rate_hz = 0`` writes every state offered. When the physics re
 from __future__ import annotations
 
 import os
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -40,7 +41,7 @@ class TruthLog:
         self.period_s = 0.0 if rate_hz == 0 else 1.0 / rate_hz
         self._writer = TlogWriter(self.path)
         self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._next_t = None
+        self._next_t: float | None = None   # due time of the next record (None: the first is due)
         self._last_t = 0.0
         self.records = 0
 
@@ -58,7 +59,7 @@ class TruthLog:
 
     def write(self, t_s: float, truth) -> None:
         """Write one record now."""
-        msg = encode_truth(self._mav, t_s, truth)
+        msg: Any = encode_truth(self._mav, t_s, truth)   # a pymavlink message (encode_truth says object)
         t_us = int(round(t_s * 1e6))
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256

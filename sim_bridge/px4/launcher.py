@@ -72,6 +72,7 @@ import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from sim_bridge.px4.stream import StreamParser
 
@@ -480,8 +481,10 @@ class _Reader:
             self.sock = None
 
     def send(self, msg) -> None:
+        sock = self.sock
+        assert sock is not None     # open() made it
         try:
-            self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.port))
+            sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.port))
         except OSError:
             pass
 
@@ -495,12 +498,14 @@ class _Reader:
         self.send(self.mav.param_request_read_encode(self.sysid, 1, name.encode(), -1))
 
     def poll(self, timeout_s: float) -> None:
-        r, _, _ = _select.select([self.sock], [], [], max(0.0, timeout_s))
+        sock = self.sock
+        assert sock is not None     # open() made it
+        r, _, _ = _select.select([sock], [], [], max(0.0, timeout_s))
         if not r:
             return
         for _ in range(256):
             try:
-                data, _addr = self.sock.recvfrom(65535)
+                data, _addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
@@ -592,7 +597,7 @@ class Px4Sitl:
         self.proc: subprocess.Popen | None = None
         self.ports: Px4Ports | None = None
         self._lock: _InstanceLock | None = None
-        self._log_fh = None
+        self._log_fh: BinaryIO | None = None   # PX4's output file while it runs
         self.log_path: Path | None = None
         self.ready_info: dict = {}
         self._reader: _Reader | None = None
@@ -623,7 +628,8 @@ class Px4Sitl:
         raise Px4StartError(f"no free PX4 instance in 0..{MAX_INSTANCE}: every one has a port in use or is locked")
 
     def _write_run_files(self) -> None:
-        d = self.run_dir
+        d, ports = self.run_dir, self.ports
+        assert d is not None and ports is not None      # start() made the folder and chose the instance
         lines = ["#!/bin/sh", "# written by sim_bridge.px4.launcher: parameters of a simulator-only vehicle"]
         lines.append("# a failing 'param set' (no such parameter in this build) must not end PX4's startup")
         lines.append("# script (v1.13's runs with set -e); wait_ready() reports the marker line instead")
@@ -632,20 +638,20 @@ class Px4Sitl:
             lines.append(f"param set {k} {_fmt_param(k, v)} || echo \"{_PARAM_FAIL} {k}\""
                          + (f"  # {why}" if why else ""))
         (d / "px4-rc.params").write_text("\n".join(lines) + "\n")
-        if self.ports.sim_tcp != 4560 + self.ports.instance:
+        if ports.sim_tcp != 4560 + ports.instance:
             orig = self.build.etc / "init.d-posix" / "px4-rc.simulator"
             text = orig.read_text()
             pat = "simulator_tcp_port=$((4560+px4_instance))"
             if pat not in text:
                 raise Px4StartError(f"cannot move PX4's simulator port: {orig} has no '{pat}' line")
-            (d / "px4-rc.simulator").write_text(text.replace(pat, f"simulator_tcp_port={self.ports.sim_tcp}"))
+            (d / "px4-rc.simulator").write_text(text.replace(pat, f"simulator_tcp_port={ports.sim_tcp}"))
 
     def command(self) -> tuple[list[str], dict[str, str]]:
         """The command line and the environment additions that start this build as an Iris."""
         assert self.ports is not None, "start() chooses the instance"
         b = self.build
         argv = [str(b.px4), "-i", str(self.ports.instance), "-d", str(b.etc)]
-        env = {}
+        env: dict[str, str] = {}
         if b.new_style:
             env.update(PX4_SYS_AUTOSTART="10016", PX4_SIM_MODEL="none_iris")
         else:
@@ -766,7 +772,7 @@ class Px4Sitl:
                         what.append("no home position")
                     if missing:
                         what.append(f"parameter {missing[0]} not read back")
-                raise Px4StartError(f"PX4 instance {self.ports.instance} not ready after {timeout_s:g} s: "
+                raise Px4StartError(f"PX4 instance {self.instance} not ready after {timeout_s:g} s: "
                                     + "; ".join(what))
             if now >= next_hb:
                 r.heartbeat()
@@ -781,6 +787,7 @@ class Px4Sitl:
         # PX4 keeps the first address that speaks to a UDP link as its partner: one socket
         # for the lifetime of this run, so later requests are still answered
         if self._reader is None:
+            assert self.ports is not None   # start() chose the instance (the callers check proc)
             self._reader = _Reader(self.ports.payload_local, self.ports.sysid)
             self._reader.open()
         return self._reader

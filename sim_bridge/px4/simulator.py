@@ -48,10 +48,11 @@ from sim_bridge.link import codec as bridge_codec
 from sim_bridge.link.clock import RealTimePacer
 from sim_bridge.px4 import codec as px4_codec
 from sim_bridge.px4.actuators import RotorSpeedMap
-from sim_bridge.px4.sensors import RateSchedule, SensorModel, sensors_with_overrides
+from sim_bridge.px4.sensors import RateSchedule, SensorModel, SensorSpec, sensors_with_overrides
 from sim_bridge.px4.stream import StreamParser
-from sim_bridge.sim_setup import load_sim_setup
+from sim_bridge.sim_setup import SimSetup, load_sim_setup
 from sim_bridge.truth_log import TruthLogWriter
+from sim_bridge.vehicle import JSBSimQuad
 
 __all__ = ["Px4SimOptions", "Px4Simulator", "Px4LinkError", "EXIT_OK", "EXIT_FAILURE", "EXIT_USAGE",
            "EXIT_LINK_LOST", "EXIT_NOT_PX4", "NOT_MAVLINK_BYTES"]
@@ -133,6 +134,9 @@ class Px4Simulator:
                  "actuator_refused_nonfinite", "actuator_channels_clamped", "lockstep_waits", "rx_other",
                  "realtime_overruns", "truth_records")
 
+    setup: SimSetup                 # the scenario flown; open() makes it
+    sensor_spec: SensorSpec         # the sensor models used; open() makes it
+
     def __init__(self, options: Px4SimOptions):
         o = options
         if o.realtime and o.speed != 1.0:
@@ -147,12 +151,10 @@ class Px4Simulator:
                 raise ValueError(f"{name} must be > 0, got {getattr(o, name)!r}")
         self.opt = o
         self.stats = {k: 0 for k in self.STAT_KEYS}
-        self.setup = None
-        self.sensor_spec = None
-        self.vehicle = None
+        self.vehicle: JSBSimQuad | None = None
         self._listen: socket.socket | None = None
         self._conn: socket.socket | None = None
-        self._truth_log = None
+        self._truth_log: TruthLogWriter | None = None
         self._px4_offsets: collections.deque = collections.deque()   # real time: PX4 clock - sim time, s
         self.parser = StreamParser()
         self.px4_sysid: int | None = None
@@ -226,17 +228,16 @@ class Px4Simulator:
         self.u_cmd = [0.0] * self.n_rotors
         self.armed = False
         self._cmd_queue: collections.deque = collections.deque()
-        self._state_sched = None        # HIL_STATE_QUATERNION (a RateSchedule): off until PX4 asks
+        self._state_sched: RateSchedule | None = None   # HIL_STATE_QUATERNION: off until PX4 asks
         self._truth_pending = [self.truth]     # written once PX4's system id is known (see _log_truth)
         self._opened = True
 
     @property
     def port(self) -> int:
         """The TCP port listened on (after :meth:`open`; useful with port 0)."""
-        assert self._listen is not None or self._conn is not None, "not open"
-        if self._listen is not None:
-            return self._listen.getsockname()[1]
-        return self._conn.getsockname()[1]
+        s = self._listen if self._listen is not None else self._conn
+        assert s is not None, "not open"
+        return s.getsockname()[1]
 
     def close(self) -> None:
         """Close PX4's connection, the listening socket, the truth log and JSBSim (idempotent)."""
@@ -287,25 +288,27 @@ class Px4Simulator:
 
     def _accept(self, should_stop) -> bool:
         o = self.opt
+        listen = self._listen
+        assert listen is not None       # open() made it; run() accepts once
         t0 = time.monotonic()
         while not should_stop():
             if o.connect_timeout_s is not None and time.monotonic() - t0 > o.connect_timeout_s:
                 raise Px4LinkError(f"no PX4 connected to TCP {o.host}:{self.port} within "
                                    f"{o.connect_timeout_s:g} s", EXIT_LINK_LOST)
             try:
-                r, _, _ = select.select([self._listen], [], [], 0.1)
+                r, _, _ = select.select([listen], [], [], 0.1)
             except InterruptedError:
                 continue
             if not r:
                 continue
             try:
-                conn, addr = self._listen.accept()
+                conn, addr = listen.accept()
             except (BlockingIOError, InterruptedError):
                 continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(o.link_timeout_s)
             self._conn = conn
-            self._listen.close()         # one PX4 per simulator; frees the port for nobody else to queue on
+            listen.close()               # one PX4 per simulator; frees the port for nobody else to queue on
             self._listen = None
             self.t_connected_wall = time.monotonic()
             o.log(f"sim-bridge: PX4 connected from {addr[0]}:{addr[1]}")
@@ -315,6 +318,7 @@ class Px4Simulator:
     def _serve(self, should_stop) -> None:
         o = self.opt
         conn = self._conn
+        assert conn is not None         # _accept() made it
         lockstep = not o.realtime
         pacer = RealTimePacer(_BOOT_SPEED if lockstep else 1.0, max_lag_s=0.1)
         now = time.monotonic()
@@ -456,8 +460,10 @@ class Px4Simulator:
 
     # ================================================================ step
     def _step_and_send(self, conn) -> None:
-        self.vehicle.step(self.u_cmd, self.steps_per_imu)
-        tr = self.vehicle.truth()
+        vehicle = self.vehicle
+        assert vehicle is not None      # open() made it
+        vehicle.step(self.u_cmd, self.steps_per_imu)
+        tr = vehicle.truth()
         self.truth = tr
         self.stats["steps"] += 1
         sm = self.sensors
@@ -496,6 +502,7 @@ class Px4Simulator:
         w.append(t_px4_s - self.t_s)
         if len(w) > 64:
             w.popleft()
+        assert self._truth_log is not None      # the caller checked
         self._truth_log.clock_offset_s = min(w)
         if self._truth_pending and self.px4_sysid is not None:
             self._flush_truth()
@@ -511,20 +518,23 @@ class Px4Simulator:
             self._truth_log.maybe_write(tr)
 
     def _flush_truth(self) -> None:
+        log = self._truth_log
+        assert log is not None      # every caller checked
         pending, self._truth_pending = self._truth_pending, []
         for tr in pending:
-            self._truth_log.maybe_write(tr)
+            log.maybe_write(tr)
 
     # ================================================================ report
     def stats_report(self) -> dict:
         """Counters, link parser counters, timing and the current state summary."""
-        out = dict(self.stats)
+        out: dict[str, object] = dict(self.stats)
         out.update({f"link.{k}": v for k, v in self.parser.stats.items()})
         out["px4_sysid"] = self.px4_sysid
         out["px4_lockstep_flag"] = self.px4_lockstep_flag
-        if self.t_first_actuator_sim is not None:
+        t_wall0 = self.t_first_actuator_wall
+        if self.t_first_actuator_sim is not None and t_wall0 is not None:      # set together (_serve)
             out["t_first_actuator_s"] = round(self.t_first_actuator_sim, 6)
-            wall = time.monotonic() - self.t_first_actuator_wall
+            wall = time.monotonic() - t_wall0
             out["wall_since_first_actuator_s"] = round(wall, 3)
             if wall > 0:
                 out["sim_per_wall"] = round((self.t_s - self.t_first_actuator_sim) / wall, 3)

@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from sanm_companion.core.params import GRAVITY_M_S2, VehicleParams
 from sanm_companion.core.types import VehicleState
@@ -497,7 +498,7 @@ class JSBSimQuad:
         self._handles().yaw_node.set_double_value(self._cM_lbfft * yaw)
 
     # ------------------------------------------------------------------ stepping
-    def step(self, motor_cmd: np.ndarray, n_steps: int = 1) -> None:
+    def step(self, motor_cmd: npt.ArrayLike, n_steps: int = 1) -> None:
         """Hold normalized motor commands for ``n_steps`` physics steps.
 
         Args:

@@ -76,7 +76,7 @@ class _RecordingVehicle:
     instances: list[_RecordingVehicle] = []
 
     def __init__(self, params, disturbances=None, physics_rate_hz=1000.0, seed=0,
-                 initial_position_ned_m=(0, 0, 0), initial_yaw_rad=0.0, on_ground=True, **initial_motion):
+                 initial_position_ned_m=(0, 0, 0), initial_yaw_rad=0.0, on_ground=True, **initial_motion) -> None:
         self.dt = 1.0 / physics_rate_hz
         self.i = 0
         self.applied: list[float] = []
@@ -119,7 +119,7 @@ class _Truth:
 class _CountingController:
     """Returns motor command = 1e-3 * step index, and records the times it was given."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.times: list[float] = []
 
     def initial_state(self):

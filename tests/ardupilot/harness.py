@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 import pytest
 
@@ -66,7 +67,7 @@ class SitlPair:
         self.sitl = ArduPilotSitl(build, self.tmp / "ap", params=arducopter_parameters(sc.nominal, sc.physics_rate_hz),
                                   home_yaw_deg=math.degrees(sc.initial_yaw_rad), speedup=SPEEDUP)
         self.bridge: subprocess.Popen | None = None
-        self._fh = None
+        self._fh: BinaryIO | None = None     # the physics' output file while it runs
 
     def bridge_cmd(self) -> list[str]:
         return [sys.executable, "-c", BRIDGE, "--ardupilot", "--scenario", str(self.scenario.path),
@@ -85,12 +86,14 @@ class SitlPair:
 
     def _wait_bound(self, timeout_s: float = 30.0) -> None:
         """Until the physics prints its banner (it has bound the port) or exits."""
+        bridge = self.bridge
+        assert bridge is not None  # start() made it just before
         t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
             if "ArduPilot JSON physics on" in self.bridge_output():
                 return
-            if self.bridge.poll() is not None:
-                raise AssertionError(f"sim-bridge --ardupilot exited {self.bridge.returncode}: {self.bridge_output()}")
+            if bridge.poll() is not None:
+                raise AssertionError(f"sim-bridge --ardupilot exited {bridge.returncode}: {self.bridge_output()}")
             time.sleep(0.05)
         raise AssertionError("sim-bridge --ardupilot did not start: " + self.bridge_output())
 
@@ -102,6 +105,7 @@ class SitlPair:
 
     def stop_bridge(self) -> int:
         """SIGINT the physics (it exits 0 and prints its counters); its exit code."""
+        assert self.bridge is not None  # start() made it (physics=True)
         return stop_process(self.bridge, signal.SIGINT, 10.0)
 
     def close(self) -> None:

@@ -27,6 +27,7 @@ from sanm_companion.core.params import GRAVITY_M_S2
 from sanm_companion.logs.reader import read_tlog
 from sim_bridge.ardupilot import protocol
 from sim_bridge.ardupilot.physics import ArduPilotPhysics, PhysicsOptions
+from sim_bridge.vehicle.truth import VehicleTruth
 
 BRIDGE = "import sys; from sim_bridge.cli import main; sys.exit(main())"
 SENDER = ("127.0.0.1", 40000)
@@ -264,11 +265,12 @@ def test_bad_options_are_one_line_errors(args, message, tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def _replies(scenario: str, n: int) -> list[bytes]:
+def _replies(scenario: str, n: int) -> list[bytes | None | VehicleTruth]:   # the n replies, then the truth
     p = ArduPilotPhysics(PhysicsOptions(scenario=scenario, port=0, silence_timeout_s=None))
     p.open()
     try:
-        out = [p.handle_datagram(servo_packet(k, (pwm_for(0.8),) * 4), SENDER) for k in range(n)]
+        out: list[bytes | None | VehicleTruth] = [
+            p.handle_datagram(servo_packet(k, (pwm_for(0.8),) * 4), SENDER) for k in range(n)]
         out.append(p.truth)
         return out
     finally:

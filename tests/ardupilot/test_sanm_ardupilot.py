@@ -50,7 +50,7 @@ more: the air-density ratio left out 0.13 m, Omega_c as the rate feed-forward 0.
 velocity bias uncorrected 0.097 m, ArduCopter's default gains a loss of control."""
 
 
-def _fly(tmp_path, output, **kw):
+def _fly(tmp_path, output, **kw) -> tuple[dict, list[str]]:
     from sanm_companion.app.sitl_ardupilot import NO_SENSOR_NOISE, launch_ardupilot
 
     b = require_build()
@@ -258,7 +258,7 @@ def test_json_port_in_use_is_one_line_and_starts_nothing(tmp_path):
     assert not list((tmp_path / "out").glob("*-run/logs/*.BIN"))
 
 
-def test_arducopter_not_answering_is_one_line_no_hang_everything_stopped(tmp_path):
+def test_arducopter_not_answering_is_one_line_no_hang_everything_stopped(tmp_path) -> None:
     """SITL started but its physics is not on its JSON port (sim-bridge told another one), so
     ArduPilot never opens its MAVLink ports: the ready wait gives up after --ap-ready-timeout-s
     with one line naming the port, and SITL and the bridge are stopped."""

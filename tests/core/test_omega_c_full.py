@@ -60,8 +60,8 @@ def _closed_loop(mode: str, T: float = 1.0):
         Omd = (out.M_d_frd_Nm - np.cross(Om, J * Om)) / J
         R = R @ expm_so3(DT * Om + 0.5 * DT * DT * Omd)
         Om = Om + DT * Omd
-    m = np.array(m)
-    return (np.array(Rc), np.array(Oc), np.array(Odc), np.array(sat), m.max(0) - m.min(0),
+    m_arr = np.array(m)
+    return (np.array(Rc), np.array(Oc), np.array(Odc), np.array(sat), m_arr.max(0) - m_arr.min(0),
             float(np.abs(st.W_x - W0).max()))
 
 

@@ -65,16 +65,16 @@ def safe_times(t0, t1, n, breaks, margin=3 * H):
     return [float(t) for t in ts if all(abs(t - b) > margin for b in breaks)]
 
 
-P2P = PointToPoint([1.0, -2.0, -0.5], [3.5, 1.0, -2.5], 4.0, start_yaw_rad=0.3, end_yaw_rad=-1.2)
+P2P = PointToPoint(np.array([1.0, -2.0, -0.5]), np.array([3.5, 1.0, -2.5]), 4.0, start_yaw_rad=0.3, end_yaw_rad=-1.2)
 CASES = {
-    "hover": (Hover([0.5, 0.2, -2.0], yaw_rad=0.7), (0.0, 5.0), []),
+    "hover": (Hover(np.array([0.5, 0.2, -2.0]), yaw_rad=0.7), (0.0, 5.0), []),
     "p2p": (P2P, (-1.0, 5.0), [0.0, 4.0]),
-    "circle_fixed": (Circle([0, 0, -2], 1.5, 5.0, yaw_rad=0.4), (0.0, 8.0), [0.0]),
-    "circle_vel_ramp": (Circle([1, 2, -3], 1.0, 4.0, yaw_mode="velocity", phase_rad=0.5,
+    "circle_fixed": (Circle(np.array([0, 0, -2]), 1.5, 5.0, yaw_rad=0.4), (0.0, 8.0), [0.0]),
+    "circle_vel_ramp": (Circle(np.array([1, 2, -3]), 1.0, 4.0, yaw_mode="velocity", phase_rad=0.5,
                                direction="counterclockwise", ramp_s=2.0, duration_s=10.0),
                         (-0.5, 11.0), [0.0, 2.0, 8.0, 10.0]),
-    "figure8": (Figure8([0, 0, -2]), (0.0, 7.0), [0.0]),
-    "figure8_vel_ramp": (Figure8([0.3, -0.2, -1.5], (1.25, 0.75), 6.0, yaw_mode="velocity",
+    "figure8": (Figure8(np.array([0, 0, -2])), (0.0, 7.0), [0.0]),
+    "figure8_vel_ramp": (Figure8(np.array([0.3, -0.2, -1.5]), (1.25, 0.75), 6.0, yaw_mode="velocity",
                                  ramp_s=2.5, duration_s=15.0), (-0.5, 16.0), [0.0, 2.5, 12.5, 15.0]),
 }
 

@@ -49,8 +49,8 @@ class Loopback:
         self.tlog = self.tmp / "fly.tlog"
         self.summary_json = self.tmp / "summary.json"
         self.bridge_out = self.tmp / "bridge.log"
-        self.daemon = None
-        self.bridge = None
+        self.daemon: subprocess.Popen[bytes] | None = None   # start(daemon=True) makes it
+        self.bridge: subprocess.Popen[bytes] | None = None   # start(bridge=True) makes it
         self.lines: list[str] = []
         self._buf = b""
         self.stdout = ""
@@ -78,8 +78,9 @@ class Loopback:
 
     def start(self, daemon: bool = True, bridge: bool = True) -> Loopback:
         if daemon:
-            self.daemon = subprocess.Popen(self.fly_cmd(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-            os.set_blocking(self.daemon.stderr.fileno(), False)
+            self.daemon = proc = subprocess.Popen(self.fly_cmd(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            assert proc.stderr is not None  # a pipe
+            os.set_blocking(proc.stderr.fileno(), False)
             time.sleep(0.3)
         if bridge:
             self._bridge_fh = open(self.bridge_out, "wb")  # noqa: SIM115  the bridge's output; closed in close()
@@ -87,7 +88,9 @@ class Loopback:
         return self
 
     def _read(self, timeout: float) -> None:
-        fd = self.daemon.stderr.fileno()
+        daemon = self.daemon
+        assert daemon is not None and daemon.stderr is not None  # start(daemon=True): stderr a pipe
+        fd = daemon.stderr.fileno()
         r, _, _ = select.select([fd], [], [], timeout)
         if not r:
             return
@@ -101,6 +104,8 @@ class Loopback:
 
     def wait_for(self, text: str, timeout: float) -> str:
         """Wait for a daemon status line containing ``text``; AssertionError after ``timeout``."""
+        daemon = self.daemon
+        assert daemon is not None  # start(daemon=True) made it
         t_end = time.monotonic() + timeout
         k = 0
         while time.monotonic() < t_end:
@@ -108,7 +113,7 @@ class Loopback:
                 if text in line:
                     return line
             k = len(self.lines)
-            if self.daemon.poll() is not None:
+            if daemon.poll() is not None:
                 self._read(0.0)
                 if not any(text in ln for ln in self.lines[k:]):
                     break
@@ -117,15 +122,17 @@ class Loopback:
 
     def wait_daemon(self, timeout: float) -> int:
         """Wait for the daemon to exit (reading its output); returns its exit code."""
+        daemon = self.daemon
+        assert daemon is not None and daemon.stdout is not None  # start(daemon=True): stdout a pipe
         t_end = time.monotonic() + timeout
-        while self.daemon.poll() is None and time.monotonic() < t_end:
+        while daemon.poll() is None and time.monotonic() < t_end:
             self._read(0.05)
-        if self.daemon.poll() is None:
+        if daemon.poll() is None:
             raise AssertionError(f"daemon still running after {timeout} s:\n" + "\n".join(self.lines[-40:]))
         self._read(0.0)
         self._read(0.0)
-        self.stdout = self.daemon.stdout.read().decode(errors="replace")
-        return self.daemon.returncode
+        self.stdout = daemon.stdout.read().decode(errors="replace")
+        return daemon.returncode
 
     def bridge_local_ports(self, timeout: float = 30.0) -> dict:
         """``{"api": (host, port), "gcs": ...}``: the bridge's own sockets, from its start banner."""
@@ -152,9 +159,11 @@ class Loopback:
         """SIGINT the bridge and wait (SIGKILL after ``timeout``); its exit code."""
         from sanm_companion.app.sitl import stop_process
 
-        if self.bridge.poll() is None:
-            self.bridge.send_signal(signal.SIGCONT)   # it may be paused (SIGSTOP) by a test
-        return stop_process(self.bridge, signal.SIGINT, timeout)
+        bridge = self.bridge
+        assert bridge is not None  # start(bridge=True) made it
+        if bridge.poll() is None:
+            bridge.send_signal(signal.SIGCONT)   # it may be paused (SIGSTOP) by a test
+        return stop_process(bridge, signal.SIGINT, timeout)
 
     def close(self) -> None:
         for p in (self.daemon, self.bridge):

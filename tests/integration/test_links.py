@@ -79,7 +79,7 @@ def _attacker(sysid=1, compid=1):
 
 def _drain(sock) -> list:
     p = mavlink.MAVLink(None)
-    out = []
+    out: list = []
     while True:
         try:
             data = sock.recv(65535)

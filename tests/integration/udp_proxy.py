@@ -118,8 +118,9 @@ class UdpFaultProxy:
                        **{k: 0 for k in FAULT_KINDS}}
         self.forwarded_t_us: list[int] = []
         self.faults: list[tuple[str, int]] = []
-        self._up_sock = self._down_sock = None
-        self._upstream_addr = None
+        self._up_sock: socket.socket | None = None     # open() binds it, stop() closes it
+        self._down_sock: socket.socket | None = None
+        self._upstream_addr: tuple[str, int] | None = None
         self._held: bytes | None = None
         self._calm = 0
         self._window = 0
@@ -131,14 +132,14 @@ class UdpFaultProxy:
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> UdpFaultProxy:
         """Bind both sockets on 127.0.0.1 (free ports)."""
-        self._up_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._up_sock.bind(("127.0.0.1", 0))
-        self._down_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._down_sock.bind(("127.0.0.1", 0))
-        for s in (self._up_sock, self._down_sock):
+        self._up_sock = up_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        up_sock.bind(("127.0.0.1", 0))
+        self._down_sock = down_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        down_sock.bind(("127.0.0.1", 0))
+        for s in (up_sock, down_sock):
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             s.setblocking(False)
-        self.port = self._up_sock.getsockname()[1]
+        self.port = up_sock.getsockname()[1]
         return self
 
     def start(self) -> UdpFaultProxy:
@@ -186,10 +187,13 @@ class UdpFaultProxy:
                 timeout = 0.05
                 if self._queue:
                     timeout = min(timeout, max(0.0, self._queue[0][0] - time.monotonic()))
-                r, _, _ = select.select([self._up_sock, self._down_sock], [], [], timeout)
-                if self._up_sock in r:
+                up_sock, down_sock = self._up_sock, self._down_sock
+                # start() opened both; stop() clears them only after this thread ended
+                assert up_sock is not None and down_sock is not None
+                r, _, _ = select.select([up_sock, down_sock], [], [], timeout)
+                if up_sock in r:
                     self._drain_up()
-                if self._down_sock in r:
+                if down_sock in r:
                     self._drain_down()
                 self._release(time.monotonic())
         except BaseException as exc:  # reported to the test by stop()/error
@@ -222,9 +226,11 @@ class UdpFaultProxy:
             return False
 
     def _drain_up(self) -> None:
+        sock = self._up_sock
+        assert sock is not None  # called by _run only, while the sockets are open
         while True:
             try:
-                data, addr = self._up_sock.recvfrom(_MAX_DATAGRAM)
+                data, addr = sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
@@ -236,9 +242,11 @@ class UdpFaultProxy:
                 self._send_down(data)
 
     def _drain_down(self) -> None:
+        sock = self._down_sock
+        assert sock is not None  # called by _run only, while the sockets are open
         while True:
             try:
-                data, _ = self._down_sock.recvfrom(_MAX_DATAGRAM)
+                data, _ = sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:

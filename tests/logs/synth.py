@@ -77,7 +77,7 @@ class _Writer:
     def __init__(self, path, logger_rate: float = 1.0):
         self.logger_rate = logger_rate
         self.fh = open(path, "wb")  # noqa: SIM115  the writer's file; closed in close()
-        self.mavs = {}
+        self.mavs: dict[tuple[int, int], mavlink2.MAVLink] = {}   # (sysid, compid) -> its encoder
         self.counts: dict[str, int] = {}
         self.offsets: list[int] = []
         self.types: list[str] = []

@@ -10,6 +10,7 @@ the tools' results with values computed from these arrays, never from the log.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,7 +108,7 @@ def write_ulog(path, seed: int = 11) -> ULogFlight:
     w.parameter("MAV_SYS_ID", 1)
     ids = {t.name: w.add_topic(t) for t in (LOCAL_POSITION, ATTITUDE, STATUS_T, SETPOINT, OUTPUTS, ATT_SETPOINT)}
     dbg = w.add_topic(DEBUG_ARRAY)
-    events = []   # (t_us, order, callable)
+    events: list[tuple[int, int, Callable[..., None]]] = []   # (t_us, order, callable)
     t_pos, pos = [], []
     n_pos = int(DURATION_S * POS_HZ)
     for k in range(n_pos):
@@ -159,6 +160,7 @@ def write_ulog(path, seed: int = 11) -> ULogFlight:
         st = 1.0 if rng.random() < 0.1 else 0.0
         mb = np.full(3, 1.4 + 0.1 * t / DURATION_S)
         x_d = reference(t)
+        values: dict[str, float | Sequence[float] | np.ndarray]   # layout.pack's argument
         values = {"t_s": t_state * 1e-6, "x_d_ned_m": x_d, "v_d_ned_m_s": [0, 0, 0], "e_x_m": e,
                   "e_v_m_s": [0, 0, 0], "e_R": [0, 0, 0], "e_Omega_rad_s": [0, 0, 0], "m_bar_kg": mb,
                   "J_bar_kg_m2": [0.03, 0.03, 0.05], "phi_x_bar_m_s2": [0.1, 0, 0],

@@ -41,7 +41,7 @@ class Topic:
             base, n = (typ.split("[")[0], int(typ.split("[")[1][:-1])) if "[" in typ else (typ, 0)
             code = _TYPES.get(base)
             if code is None:            # a nested type: pack by hand (raw_data)
-                fmt = None
+                fmt = ""                # no struct
                 break
             fmt += (f"{n}s" if code == "c" else f"{n}{code}") if n else code
         self.struct = struct.Struct(fmt) if fmt else None
@@ -57,6 +57,7 @@ class Topic:
                 flat.extend(v)
             else:
                 flat.append(v)
+        assert self.struct is not None  # a nested type has no struct: its data goes through raw_data
         return self.struct.pack(*flat)
 
 

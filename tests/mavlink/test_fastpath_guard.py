@@ -55,9 +55,7 @@ def _changed_internals(monkeypatch, how: str) -> None:
     if how == "missing attribute":
         monkeypatch.setattr(mavlink.MAVLink_odometry_message, "fieldtypes", None)   # pymavlink itself does not read it
     else:   # the header object pymavlink builds takes its arguments in another order
-        orig = mavlink.MAVLink_header
-
-        class Swapped(orig):
+        class Swapped(mavlink.MAVLink_header):
             def __init__(self, msgId, incompat_flags=0, compat_flags=0, mlen=0, seq=0, srcSystem=0, srcComponent=0):
                 super().__init__(msgId, incompat_flags, compat_flags, mlen, seq, srcComponent, srcSystem)
 

@@ -21,8 +21,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -92,11 +94,13 @@ class Px4Pair:
         self.sitl = Px4Sitl(build, run_dir=self.tmp / "px4", params=params, ulog=False)
         self.bridge: subprocess.Popen | None = None
         self.bridge_code: int | None = None
-        self._out = None
+        self._out: BinaryIO | None = None     # the bridge's output file while it runs
 
     def start(self) -> Px4Pair:
         self.sitl.start()
-        cmd = [sys.executable, "-c", BRIDGE, "--px4", "--px4-port", str(self.sitl.ports.sim_tcp),
+        ports = self.sitl.ports
+        assert ports is not None  # start() chose the instance
+        cmd = [sys.executable, "-c", BRIDGE, "--px4", "--px4-port", str(ports.sim_tcp),
                "--scenario", self.scenario, "--truth-log", str(self.truth_log), "--truth-log-rate", "100",
                "--px4-connect-timeout", "60"]
         cmd += ["--realtime"] if self.realtime else ["--speed", "max"]
@@ -105,8 +109,8 @@ class Px4Pair:
         self.bridge = subprocess.Popen(cmd, stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
         return self
 
-    def stop_bridge(self) -> int:
-        """SIGINT the bridge (it writes its stats and closes the truth log); its exit code."""
+    def stop_bridge(self) -> int | None:
+        """SIGINT the bridge (it writes its stats and closes the truth log); its exit code (None: never started)."""
         if self.bridge is not None and self.bridge_code is None:
             self.bridge_code = stop_process(self.bridge, signal.SIGINT, 10.0)
         return self.bridge_code
@@ -183,8 +187,8 @@ class MissionClient:
         self.t_px4 = 0.0
         self._next_hb = 0.0
         self._t0 = time.monotonic()
-        self.on_hold_start = None       # optional callables (bench: CPU counters)
-        self.on_hold_end = None
+        self.on_hold_start: Callable[[], object] | None = None   # optional callables (bench: CPU counters)
+        self.on_hold_end: Callable[[], object] | None = None
 
     def close(self) -> None:
         self.m.close()
@@ -344,6 +348,8 @@ def clock_offset(rec: FlightRecord, t_truth, x_truth, search_s: float = 2.0) -> 
     too). Used for nolockstep PX4, whose clock is not the simulation's; in lockstep it
     comes out as PX4's estimation lag (a few tens of ms).
     """
+    assert rec.t_armed is not None and rec.t_takeoff_cmd is not None and rec.t_hold_start is not None, \
+        "a record of a whole flight (MissionClient.fly_takeoff_hold_land)"
     a = rec.lpos_array()
     arm_p = int(np.searchsorted(a[:, 0], rec.t_armed))
     z0p = a[min(arm_p, len(a) - 1), 3]
@@ -389,6 +395,8 @@ class HoldMetrics:
 
 def hold_metrics(rec: FlightRecord, truth, offset_s: float = 0.0) -> HoldMetrics:
     """The hold's numbers from the flight record and the truth log (``offset_s``: see :func:`clock_offset`)."""
+    assert rec.t_armed is not None and rec.t_hold_start is not None and rec.t_hold_end is not None, \
+        "a record of a whole flight (MissionClient.fly_takeoff_hold_land)"
     t_tr, x_tr = truth[0], truth[1]
     ta = rec.t_armed + offset_s
     i0 = int(np.searchsorted(t_tr, ta))

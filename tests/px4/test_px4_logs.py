@@ -26,7 +26,7 @@ pytestmark = pytest.mark.integration
 
 
 @pytest.fixture(scope="module")
-def px4_flight(tmp_path_factory):
+def px4_flight(tmp_path_factory) -> dict:
     from sanm_companion.app.sitl_px4 import launch_px4
 
     b = require_build("1.13", True)

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.integration
 NO_NOISE = ["--no-sensor-noise"]
 
 
-def _fly(tmp_path, version, lockstep, output, **kw):
+def _fly(tmp_path, version, lockstep, output, **kw) -> tuple[dict, list[str]]:
     from sanm_companion.app.sitl_px4 import launch_px4
 
     b = require_build(version, lockstep)
@@ -74,6 +74,7 @@ def _state_vs_ulog_m(tlog, ulog) -> float:
     t_s = np.asarray(s["t_s"], dtype=float)
     x_est = np.asarray(s["x_d_ned_m"], dtype=float) + np.asarray(s["e_x_m"], dtype=float)
     lp = read_ulog(ulog).raw("vehicle_local_position")
+    assert lp is not None, "PX4 logged no vehicle_local_position"
     t_lp = lp["timestamp"] * 1e-6
     inside = (t_s >= t_lp[0]) & (t_s <= t_lp[-1])
     assert inside.sum() > 0.9 * len(t_s)

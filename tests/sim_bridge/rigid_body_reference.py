@@ -41,10 +41,10 @@ class RefVehicle:
     tau_down_s: float
     g_m_s2: float = 9.80665
     rho_kg_m3: float = 1.225
-    drag_area_m2: np.ndarray = None  # (3,) or None
-    wind_ned_m_s: np.ndarray = None  # (3,) or None
-    force_ned_N: np.ndarray = None   # (3,) or None
-    moment_frd_Nm: np.ndarray = None  # (3,) or None
+    drag_area_m2: np.ndarray | None = None  # (3,) or None
+    wind_ned_m_s: np.ndarray | None = None  # (3,) or None
+    force_ned_N: np.ndarray | None = None   # (3,) or None
+    moment_frd_Nm: np.ndarray | None = None  # (3,) or None
 
 
 def _deriv(veh: RefVehicle, s: np.ndarray, w_cmd: np.ndarray) -> np.ndarray:
@@ -100,7 +100,7 @@ def simulate(veh: RefVehicle, x0: np.ndarray, q0: np.ndarray, w0: np.ndarray,
     n = len(w0)
     s = np.concatenate([x0, np.zeros(3), q0, np.zeros(3), w0]).astype(float)
     steps = int(round(t_end_s / h_s))
-    out = {k: [] for k in ("t", "x", "v", "q", "Omega", "w")}
+    out: dict[str, list] = {k: [] for k in ("t", "x", "v", "q", "Omega", "w")}
 
     def record(t, s):
         out["t"].append(t)

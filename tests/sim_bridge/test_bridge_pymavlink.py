@@ -72,9 +72,9 @@ class BridgeProcess:
 class Seen:
     """What the client has received so far."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.heartbeat = None
-        self.heartbeat_wall = []
+        self.heartbeat_wall: list = []       # (wall s, HEARTBEAT)
         self.texts: list[str] = []
         self.acks: list = []
         self.params: dict = {}

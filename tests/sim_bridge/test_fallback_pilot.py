@@ -89,7 +89,7 @@ class Flight:
             self.cmdr.hold_x_ned_m = np.array(hold_ned_m, dtype=float)
         self.pilot = pilot if pilot is not None else FallbackPilot(params)
         self.n = len(params.rotors)
-        self.log = []   # (t, x(3), v(3), tilt, source, armed, on_ground, cmd, setpoint tilt or None)
+        self.log: list[tuple] = []   # (t, x(3), v(3), tilt, source, armed, on_ground, cmd, setpoint tilt or None)
 
     def run(self, duration_s: float):
         k = int(round(TICK_S * PHYSICS_HZ))
@@ -98,7 +98,9 @@ class Flight:
             sp_tilt = None
             if src in (OutputSource.HOLD, OutputSource.LAND):
                 cmd = self.pilot.step(src, self.cmdr, self.q.state())
-                sp_tilt = self.pilot.last_setpoint.tilt_rad
+                sp = self.pilot.last_setpoint
+                assert sp is not None  # set by every step that flew (the states here are valid)
+                sp_tilt = sp.tilt_rad
             else:
                 cmd = np.zeros(self.n)
             assert cmd.shape == (self.n,) and np.all(np.isfinite(cmd)) and np.all((cmd >= 0) & (cmd <= 1))

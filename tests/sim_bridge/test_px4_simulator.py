@@ -30,7 +30,7 @@ pytestmark = pytest.mark.integration
 class Running:
     """A Px4Simulator running in a thread; the exception it ended with is kept."""
 
-    def __init__(self, **kw):
+    def __init__(self, **kw) -> None:
         kw.setdefault("port", 0)
         kw.setdefault("speed", math.inf)
         kw.setdefault("sensor_overrides", [("noise", False)])
