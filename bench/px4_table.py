@@ -4,6 +4,7 @@ SITL and the emulated bridge, on the figure8_wind mission.
     SANM_PX4_SITL=../shared/px4 python bench/px4_table.py            # the whole table
     python bench/px4_table.py --only emulated                         # no PX4 needed
     python bench/px4_table.py --controllers sanm geometric --noise    # PX4's default sensor noise
+    SANM_PX4_SITL=../shared/px4 python bench/px4_table.py --outputs rates   # the rates rows only
 
 Rows: (autopilot, output mode); columns: sanm, geometric, geometric-integral, and the
 ratios of SANM to each baseline. Real PX4 rows: ``sanm-companion sitl --px4`` (v1.13.3
@@ -60,12 +61,14 @@ def main(argv=None) -> int:
     ap.add_argument("--only", choices=("px4", "emulated"), default=None)
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     ap.add_argument("--noise", action="store_true", help="PX4 rows with sim-bridge's default sensor noise")
+    ap.add_argument("--outputs", nargs="+", default=list(EMULATED_MODES), choices=EMULATED_MODES,
+                    help="only the rows of these output modes (default: all)")
     args = ap.parse_args(argv)
     px4 = os.environ.get("SANM_PX4_SITL", "")
     rows = []
     work = Path(tempfile.mkdtemp(prefix="sanm-px4-table-"))
     if args.only != "px4":
-        for mode in EMULATED_MODES:
+        for mode in (m for m in EMULATED_MODES if m in args.outputs):
             rows.append(("emulated PX4 (sim-bridge)", mode,
                          {c: emulated_cell(mode, c, work / f"emu-{mode}-{c}") for c in args.controllers}))
             print(rows[-1], flush=True)
@@ -73,6 +76,8 @@ def main(argv=None) -> int:
         if not px4:
             print("SANM_PX4_SITL is not set: PX4 rows skipped", file=sys.stderr)
         for label, version, realtime, mode in PX4_ROWS if px4 else ():
+            if mode not in args.outputs:
+                continue
             rows.append((label, mode, {c: px4_cell(px4, version, realtime, mode, c, args.noise,
                                                    work / f"px4-{version}-{mode}-{c}") for c in args.controllers}))
             print(rows[-1], flush=True)
