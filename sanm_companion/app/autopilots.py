@@ -25,6 +25,8 @@ attitude setpoint      R_c led by Omega_c / k_att, no rate     R_c, no lead, no 
                                                                the companion dies; see below)
 k_att (rates)          PX4's MC_*_P 6.5, 6.5, 2.8              ArduCopter's ATC_ANG_RLL/PIT_P 4.5, 4.5;
                                                                yaw 2 (``ARDUCOPTER_ATTITUDE_P_GAINS``)
+rate lead (rates)      80 ms, PX4's measured rate-loop lag     none (not measured)
+                       (``PX4_RATE_LOOP_LAG_S``)
 =====================  =====================================  ==========================================
 
 **Take-off on ArduCopter 4.5.** In GUIDED with SET_ATTITUDE_TARGET, ArduCopter 4.5.7 detects a
@@ -55,7 +57,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from sanm_companion.core.setpoints import ARDUCOPTER_ATTITUDE_P_GAINS, PX4_ATTITUDE_P_GAINS
+from sanm_companion.core.setpoints import ARDUCOPTER_ATTITUDE_P_GAINS, PX4_ATTITUDE_P_GAINS, PX4_RATE_LOOP_LAG_S
 from sanm_companion.mavlink import codec
 from sanm_companion.mavlink.state_source import ODOMETRY, POSITION_ATTITUDE
 
@@ -118,8 +120,9 @@ class AutopilotProfile:
             offboard (PX4).
         params: :class:`ParamSetting` read (and set) in phase ``setup``, before arming.
         samples: message types the setup needs one of (``SCALED_PRESSURE``), and their ids.
-        k_att_rad_s, rate_feedforward, attitude_lead: the session's defaults for ``rates`` and
-            ``attitude`` (``core.setpoints``).
+        k_att_rad_s, rate_feedforward, attitude_lead, rate_lead_s: the session's defaults for
+            ``rates`` and ``attitude`` (``core.setpoints``). ``rate_lead_s``: PX4 its rate loop's
+            measured lag (``PX4_RATE_LOOP_LAG_S``); ArduPilot 0 (not measured there).
         max_state_rate_hz: the most the state messages are asked for (None: the mission's
             control rate). ArduPilot: 100 Hz (ours): it does not wait for the companion, whose
             steps then must keep up in real time; at 250 Hz on a shared 2-core machine (load 6)
@@ -154,6 +157,7 @@ class AutopilotProfile:
     k_att_rad_s: tuple = PX4_ATTITUDE_P_GAINS
     rate_feedforward: str = "none"
     attitude_lead: bool = True
+    rate_lead_s: float = 0.0
     max_state_rate_hz: float | None = None
     velocity_bias_tau_s: float = 0.0
     autopilot_liftoff: bool = False
@@ -205,7 +209,7 @@ PX4 = AutopilotProfile(
                     float(codec.PX4_AUTO_SUB_MODES["LAND"]))},
     mode_names={"offboard": "OFFBOARD", "hold": "AUTO.LOITER", "land": "AUTO.LAND"},
     mode_before_arming=False, samples={},
-    k_att_rad_s=PX4_ATTITUDE_P_GAINS, rate_feedforward="none", attitude_lead=True)
+    k_att_rad_s=PX4_ATTITUDE_P_GAINS, rate_feedforward="none", attitude_lead=True, rate_lead_s=PX4_RATE_LOOP_LAG_S)
 
 _INT32 = codec.mavlink.MAV_PARAM_TYPE_INT32
 _INT8 = codec.mavlink.MAV_PARAM_TYPE_INT8

@@ -74,7 +74,7 @@ __all__ = ["FlyOptions", "FlyDaemon", "DEFAULT_CONNECT", "DEFAULT_MISSION", "TIM
 AUTO_OUTPUT = {p.name: p.default_output for p in PROFILES.values()}
 """``--output auto``: the mode each autopilot takes in every release (lockstep too)."""
 
-PROFILE_SESSION_FIELDS = ("k_att_rad_s", "rate_feedforward", "attitude_lead")
+PROFILE_SESSION_FIELDS = ("k_att_rad_s", "rate_feedforward", "attitude_lead", "rate_lead_s")
 """SessionConfig fields an autopilot profile has defaults for (``FlyOptions.session_auto``)."""
 
 STREAM_MIN_HZ = {"motors": 80.0, "controls": 80.0, "rates": 30.0, "attitude": 20.0}
@@ -119,9 +119,13 @@ class FlyOptions:
             autopilot found (``--output auto``).
         session_auto: names of :data:`PROFILE_SESSION_FIELDS` whose ``session`` value is a
             placeholder: take the autopilot profile's (``--k-att``, ``--rate-ff``,
-            ``--attitude-lead`` not given).
+            ``--attitude-lead``, ``--rate-lead-s`` not given).
         air_density_ratio: ArduPilot: its air-density ratio rho / rho_0 to match its throttle
             compensation (None: computed from its SCALED_PRESSURE as ArduPilot computes it).
+        test_setpoint_delay: testing, lockstep only: every setpoint goes out this many
+            setpoints late (the one of N states before; the first N repeat the first), a
+            delay of N state periods added to the loop to measure its delay margin
+            (``bench/rates_delay_margin.py``); 0: off.
     """
 
     connect: str = DEFAULT_CONNECT
@@ -143,6 +147,13 @@ class FlyOptions:
     output_auto: bool = False
     session_auto: frozenset = frozenset()
     air_density_ratio: float | None = None
+    test_setpoint_delay: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.test_setpoint_delay <= 100:
+            raise ValueError(f"test_setpoint_delay must be in [0, 100] setpoints, got {self.test_setpoint_delay}")
+        if self.test_setpoint_delay and not self.lockstep:
+            raise ValueError("a test setpoint delay is for lockstep simulators only (--lockstep)")
 
 
 class FlyDaemon:
@@ -180,6 +191,8 @@ class FlyDaemon:
         # (t_us, setpoint) of the newest state, sent after the drain
         self._pending_sp: tuple[int, Setpoint] | None = None
         self._last_sp: Setpoint | None = None      # the last controller setpoint (held while the feed is stale)
+        # FlyOptions.test_setpoint_delay: the setpoints not sent yet, oldest first
+        self._delay_line: deque[Setpoint] | None = deque() if options.test_setpoint_delay > 0 else None
         # telemetry of the last controller step, built and sent after that step's setpoint
         # (off the state -> setpoint path) and before anything else goes out
         self._pending_tlm: tuple[VehicleState, ss.Step, bool] | None = None
@@ -400,6 +413,10 @@ class FlyDaemon:
         if after_telemetry and self._pending_tlm is not None:
             self._flush_telemetry()
         assert self.sink is not None   # open() made it
+        line = self._delay_line
+        if line is not None:   # testing (FlyOptions.test_setpoint_delay): the one of N setpoints before
+            line.append(setpoint)
+            setpoint = line.popleft() if len(line) > self.opt.test_setpoint_delay else line[0]
         try:
             self.sink.send(t_us, setpoint)
         except codec.CodecError as exc:  # never happens with a checked command; counted if it does

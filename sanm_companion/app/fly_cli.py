@@ -59,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--lockstep", action="store_true",
                    help="the vehicle is a lockstep simulator: judge the state feed and heartbeats on its "
                         "clock (sanm-companion sitl sets this)")
+    g.add_argument("--test-setpoint-delay", type=int, default=0, metavar="N",
+                   help="testing, --lockstep only: send every setpoint N setpoints late (N state periods "
+                        "of added loop delay, to measure the delay margin: bench/rates_delay_margin.py)")
     g.add_argument("--lockstep-backstop-s", type=float, default=sf.LOCKSTEP_BACKSTOP_S, metavar="S",
                    help=f"lockstep: wall time without states or heartbeats that still ends the flight "
                         f"({sf.LOCKSTEP_BACKSTOP_S:g} s)")
@@ -84,6 +87,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--k-att", type=float, nargs=3, default=None, metavar=("R", "P", "Y"),
                    help="rates: attitude P gains of the body-rate command, 1/s (default: the autopilot's, "
                         "PX4 6.5 6.5 2.8, ArduPilot 4.5 4.5 4.5)")
+    g.add_argument("--rate-lead-s", type=float, default=None, metavar="S",
+                   help="rates: lead the commanded rate by the autopilot's rate-loop lag, Omega_c + S "
+                        "Omegadot_c (default: the autopilot's, PX4 0.08 (its measured lag), ArduPilot 0; "
+                        "docs/px4.md)")
     g.add_argument("--rate-ff", nargs="?", const="omega_c", default=None, choices=RATE_FEEDFORWARD,
                    help="attitude: the body-rate feed-forward sent with the quaternion: none, omega_c (the "
                         "commanded Omega_c; the value when the option is given alone) or setpoint (the rate of "
@@ -159,11 +166,17 @@ def options_from_args(args: argparse.Namespace, mission, settle_default: float =
         raise ValueError(f"--thr-mdl-fac must be in [0, 1], got {args.thr_mdl_fac}")
     if args.k_att is not None and not all(0.0 < k <= 100.0 for k in args.k_att):
         raise ValueError(f"--k-att gains must be in (0, 100] 1/s, got {args.k_att}")
+    if args.test_setpoint_delay and not (0 < args.test_setpoint_delay <= 100 and args.lockstep):
+        raise ValueError(f"--test-setpoint-delay must be in [0, 100] and needs --lockstep, "
+                         f"got {args.test_setpoint_delay}{'' if args.lockstep else ' without --lockstep'}")
+    if args.rate_lead_s is not None and not 0.0 <= args.rate_lead_s <= 0.5:
+        raise ValueError(f"--rate-lead-s must be in [0, 0.5] s, got {args.rate_lead_s}")
     if args.air_density_ratio is not None and not 0.5 <= args.air_density_ratio <= 1.25:
         raise ValueError(f"--air-density-ratio must be in [0.5, 1.25] (ArduPilot's range), "
                          f"got {args.air_density_ratio}")
     auto = frozenset(name for name, given in (("k_att_rad_s", args.k_att), ("rate_feedforward", args.rate_ff),
-                                              ("attitude_lead", args.attitude_lead)) if given is None)
+                                              ("attitude_lead", args.attitude_lead),
+                                              ("rate_lead_s", args.rate_lead_s)) if given is None)
     mixer = px4_mixer_for(args.px4_mixer, mission.nominal, args.thr_mdl_fac) if args.output == "controls" else None
     session = SessionConfig(climb_s=args.climb_s, land_s=args.land_s,
                             settle_s=settle_default if args.settle_s is None else args.settle_s,
@@ -173,7 +186,8 @@ def options_from_args(args: argparse.Namespace, mission, settle_default: float =
                                                         EscMap(*args.esc_map) if args.esc_map else None),
                             k_att_rad_s=tuple(args.k_att) if args.k_att is not None else PX4_ATTITUDE_P_GAINS,
                             rate_feedforward=args.rate_ff or "none",
-                            attitude_lead=args.attitude_lead is not False, mixer=mixer)
+                            attitude_lead=args.attitude_lead is not False,
+                            rate_lead_s=args.rate_lead_s or 0.0, mixer=mixer)
     log = None
     if not args.no_log:
         log = args.log or os.path.join("out", time.strftime("fly-%Y%m%dT%H%M%SZ.tlog", time.gmtime()))
@@ -183,6 +197,7 @@ def options_from_args(args: argparse.Namespace, mission, settle_default: float =
                       summary_json=args.summary_json, target_system=args.target_system,
                       target_component=args.target_component, source_system=args.sysid,
                       lockstep=args.lockstep, lockstep_backstop_s=args.lockstep_backstop_s,
+                      test_setpoint_delay=args.test_setpoint_delay,
                       session=session, flight=flight, output_auto=args.output == "auto", session_auto=auto,
                       air_density_ratio=args.air_density_ratio)
 

@@ -153,6 +153,8 @@ class SessionConfig:
         rate_feedforward: ``attitude``: the body-rate feed-forward, ``core.setpoints.RATE_FEEDFORWARD``
             (``"none"``, ``"omega_c"``: Omega_c, ``"setpoint"``: the rate of the setpoints sent).
         attitude_lead: ``attitude``: lead R_c by Omega_c / k_att (``core.setpoints``).
+        rate_lead_s: ``rates``: lead the commanded rate by the autopilot's rate-loop lag, s
+            (``Omega_c + rate_lead_s Omegadot_c``; ``core.setpoints``); 0: none.
         mixer: ``controls``: the autopilot's mixer (``common.px4_mixer.Px4Mixer``).
     """
 
@@ -170,6 +172,7 @@ class SessionConfig:
     k_att_rad_s: tuple = sp.PX4_ATTITUDE_P_GAINS
     rate_feedforward: str = "none"
     attitude_lead: bool = True
+    rate_lead_s: float = 0.0
     mixer: object = None
 
     def __post_init__(self) -> None:
@@ -177,6 +180,8 @@ class SessionConfig:
             raise ValueError(f"output must be one of {sp.OUTPUT_MODES}, got {self.output!r}")
         if self.output == "controls" and self.mixer is None:
             raise ValueError("output 'controls' needs the autopilot's mixer")
+        if not 0.0 <= self.rate_lead_s <= 0.5:
+            raise ValueError(f"rate_lead_s must be in [0, 0.5] s, got {self.rate_lead_s!r}")
 
 
 def bounded_trajectory(traj, duration_s: float):
@@ -471,7 +476,8 @@ class ControlSession:
             return sp.controls_setpoint(step.command, self.cfg.mixer, self.mission.nominal.omega_max_rad_s,
                                         self.thrust_model.esc)
         if mode == "rates":
-            return sp.rates_setpoint(state.R, step.out, self.thrust_model, self.cfg.k_att_rad_s)
+            return sp.rates_setpoint(state.R, step.out, self.thrust_model, self.cfg.k_att_rad_s,
+                                     self.cfg.rate_lead_s)
         prev = None
         if self._prev_sp is not None:
             prev = (self._prev_sp[0], float(state.t_s) - self._prev_sp[1])

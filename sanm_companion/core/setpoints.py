@@ -16,6 +16,9 @@ docs/daemon.md "Output modes"):
   proportional part on SO(3) plus the commanded rate, ``Omega_sp = -k_att o e_R + R^T R_c
   Omega_c`` (e_R = vee(R_c^T R - R^T R_c) / 2, Lee 2010), with ``k_att`` PX4's attitude P
   gains by default (MC_ROLL_P, MC_PITCH_P, MC_YAW_P = 6.5, 6.5, 2.8 1/s in v1.13).
+  The commanded rate can be led by the autopilot's rate-loop lag (ours): ``Omega_c +
+  tau_r Omegadot_c`` in place of ``Omega_c``, so a rate loop that follows its setpoint like
+  ``1 / (1 + tau_r s)`` follows Omega_c itself to first order (:data:`PX4_RATE_LOOP_LAG_S`).
 * ``attitude``: the commanded attitude as a quaternion and the thrust (ArduPilot GUIDED and
   PX4 both accept it), optionally the body-rate feed-forward ``Omega_c``. An autopilot's
   attitude loop is a P law on the attitude error (PX4: ``rate_sp = k_att o theta``, theta the
@@ -72,7 +75,8 @@ import numpy as np
 
 from sanm_companion.core.so3 import R_to_quat, exp_map
 
-__all__ = ["OUTPUT_MODES", "PX4_ATTITUDE_P_GAINS", "ARDUCOPTER_ATTITUDE_P_GAINS", "ThrustModel", "EscMap",
+__all__ = ["OUTPUT_MODES", "PX4_ATTITUDE_P_GAINS", "PX4_RATE_LOOP_LAG_S", "ARDUCOPTER_ATTITUDE_P_GAINS",
+           "ThrustModel", "EscMap",
            "body_rate_command", "Setpoint", "rates_setpoint", "attitude_setpoint", "controls_setpoint",
            "ROTATIONAL_SLICES_ACT", "neutral_setpoint", "motors_setpoint", "arducopter_air_density_ratio",
            "RATE_FEEDFORWARD", "setpoint_rate"]
@@ -86,6 +90,14 @@ in each mode (module docstring)."""
 
 PX4_ATTITUDE_P_GAINS = (6.5, 6.5, 2.8)
 """PX4 v1.13's MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 1/s (the default ``k_att`` of ``rates``)."""
+
+PX4_RATE_LOOP_LAG_S = 0.08
+"""The lag of PX4's rate loop, s, the ``rates`` lead on PX4 (ours, measured): PX4's logged
+``vehicle_angular_velocity`` follows its ``vehicle_rates_setpoint`` 80 ms late (the best
+cross-correlation, 0.998) in v1.13.3 and v1.15.4 SITL with the iris gains, in SANM's and the
+geometric law's figure-8 (``bench/rates_delay_margin.py`` prints it). Without the lead SANM's
+body-rate command through v1.13 lost control with 8 ms of setpoint delay added (2 flights of
+2) and, rarely, on a loaded machine without it; with it SANM flew with 24 ms added (docs/px4.md)."""
 
 ARDUCOPTER_ATTITUDE_P_GAINS = (4.5, 4.5, 2.0)
 """The daemon's ``k_att`` on ArduCopter, 1/s: roll and pitch ArduCopter 4.5's default ATC_ANG_RLL_P /
@@ -262,9 +274,22 @@ class Setpoint:
     R_sp: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
-def rates_setpoint(R: np.ndarray, out, thrust_model: ThrustModel, k_att_rad_s=PX4_ATTITUDE_P_GAINS) -> Setpoint:
-    """``rates``: body rates (:func:`body_rate_command`) and the normalized collective f_d."""
-    w = body_rate_command(R, out.R_c, out.Omega_c_rad_s, k_att_rad_s)
+def rates_setpoint(R: np.ndarray, out, thrust_model: ThrustModel, k_att_rad_s=PX4_ATTITUDE_P_GAINS,
+                   rate_lead_s: float = 0.0) -> Setpoint:
+    """``rates``: body rates (:func:`body_rate_command`) and the normalized collective f_d.
+
+    Args:
+        R: attitude, body FRD -> NED, (3, 3).
+        out: the step's ControlOutput (R_c, Omega_c_rad_s, Omegadot_c_rad_s2, f_d_N).
+        thrust_model: the autopilot's thrust chain (normalizes f_d).
+        k_att_rad_s: attitude P gains per body axis, 1/s, (3,).
+        rate_lead_s: the lead ``tau_r`` of the commanded rate, s (>= 0): ``Omega_c + tau_r
+            Omegadot_c`` replaces ``Omega_c`` (module docstring); 0 sends Omega_c.
+    """
+    Omega_ff = np.asarray(out.Omega_c_rad_s, dtype=float)
+    if rate_lead_s:
+        Omega_ff = Omega_ff + float(rate_lead_s) * np.asarray(out.Omegadot_c_rad_s2, dtype=float)
+    w = body_rate_command(R, out.R_c, Omega_ff, k_att_rad_s)
     f = float(out.f_d_N)
     T = thrust_model.normalized(f, float(R[2, 2]))
     lo, hi = thrust_model.thrust_range_N()
