@@ -53,7 +53,9 @@ def test_daemon_log_summary_agrees_with_the_daemon(loopback):
     for k in ("m_bar_kg", "J_bar_kg_m2", "phi_x_bar_m_s2"):
         assert s["estimates"][k] == pytest.approx(daemon["estimates"][k], rel=1e-5, abs=1e-6)
     sp = s["setpoints"]
-    assert sp["missing"] == 0
+    # every state answered but the ones the daemon superseded (it drained two and answered the
+    # newer: 0 on an idle machine, 1 in a loaded CI run), as the daemon counted them
+    assert sp["missing"] == daemon["counts"]["superseded"]
     assert sp["rate_vehicle_clock_hz"] == pytest.approx(s["state_stream"]["rate_hz"], rel=0.01)
 
 
