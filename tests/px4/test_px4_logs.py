@@ -154,8 +154,12 @@ def test_damaged_px4_ulogs_are_reported(px4_flight, ulog, tmp_path):
 
     with open(px4_flight["ulog"], "rb") as fh:
         data = fh.read()
+    # cut inside a data message: a cut at a fixed fraction lands on a message boundary now and
+    # then (once in a CI run), which leaves a shorter, undamaged log
+    p_cut = _data_message_offset(bytearray(data), int(len(data) * 0.6))
+    assert struct.unpack_from("<H", data, p_cut)[0] >= 2
     cut = tmp_path / "cut.ulg"
-    cut.write_bytes(data[: int(len(data) * 0.6)])
+    cut.write_bytes(data[: p_cut + 3 + 1])                 # its header and one payload byte
     r = _cli("summary", str(cut), "--json")
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     s = json.loads(r.stdout)
