@@ -74,6 +74,9 @@ __all__ = ["FlyOptions", "FlyDaemon", "DEFAULT_CONNECT", "DEFAULT_MISSION", "TIM
 AUTO_OUTPUT = {p.name: p.default_output for p in PROFILES.values()}
 """``--output auto``: the mode each autopilot takes in every release (lockstep too)."""
 
+MAX_TEST_SETPOINT_DELAY = 100
+"""The most setpoints ``FlyOptions.test_setpoint_delay`` may hold back."""
+
 PROFILE_SESSION_FIELDS = ("k_att_rad_s", "rate_feedforward", "attitude_lead", "rate_lead_s")
 """SessionConfig fields an autopilot profile has defaults for (``FlyOptions.session_auto``)."""
 
@@ -150,8 +153,9 @@ class FlyOptions:
     test_setpoint_delay: int = 0
 
     def __post_init__(self) -> None:
-        if not 0 <= self.test_setpoint_delay <= 100:
-            raise ValueError(f"test_setpoint_delay must be in [0, 100] setpoints, got {self.test_setpoint_delay}")
+        if not 0 <= self.test_setpoint_delay <= MAX_TEST_SETPOINT_DELAY:
+            raise ValueError(f"test_setpoint_delay must be in [0, {MAX_TEST_SETPOINT_DELAY}] setpoints, "
+                             f"got {self.test_setpoint_delay}")
         if self.test_setpoint_delay and not self.lockstep:
             raise ValueError("a test setpoint delay is for lockstep simulators only (--lockstep)")
 
@@ -191,8 +195,9 @@ class FlyDaemon:
         # (t_us, setpoint) of the newest state, sent after the drain
         self._pending_sp: tuple[int, Setpoint] | None = None
         self._last_sp: Setpoint | None = None      # the last controller setpoint (held while the feed is stale)
-        # FlyOptions.test_setpoint_delay: the setpoints not sent yet, oldest first
-        self._delay_line: deque[Setpoint] | None = deque() if options.test_setpoint_delay > 0 else None
+        # FlyOptions.test_setpoint_delay: the last N + 1 setpoints, the one to send first
+        n_delay = options.test_setpoint_delay
+        self._delay_line: deque[Setpoint] | None = deque(maxlen=n_delay + 1) if n_delay > 0 else None
         # telemetry of the last controller step, built and sent after that step's setpoint
         # (off the state -> setpoint path) and before anything else goes out
         self._pending_tlm: tuple[VehicleState, ss.Step, bool] | None = None
@@ -416,7 +421,7 @@ class FlyDaemon:
         line = self._delay_line
         if line is not None:   # testing (FlyOptions.test_setpoint_delay): the one of N setpoints before
             line.append(setpoint)
-            setpoint = line.popleft() if len(line) > self.opt.test_setpoint_delay else line[0]
+            setpoint = line[0]
         try:
             self.sink.send(t_us, setpoint)
         except codec.CodecError as exc:  # never happens with a checked command; counted if it does

@@ -22,9 +22,16 @@ from pathlib import Path
 
 from sanm_companion.app import flight as fl
 from sanm_companion.app import safety as sf
-from sanm_companion.app.fly import AUTO_OUTPUT, DEFAULT_CONNECT, DEFAULT_MISSION, FlyDaemon, FlyOptions
+from sanm_companion.app.fly import (
+    AUTO_OUTPUT,
+    DEFAULT_CONNECT,
+    DEFAULT_MISSION,
+    MAX_TEST_SETPOINT_DELAY,
+    FlyDaemon,
+    FlyOptions,
+)
 from sanm_companion.app.monitor import MONITOR_ACTIONS, MonitorLimits
-from sanm_companion.app.session import SessionConfig, bounded_trajectory
+from sanm_companion.app.session import MAX_RATE_LEAD_S, SessionConfig, bounded_trajectory
 from sanm_companion.common.px4_mixer import Px4Mixer, load_mixer_geometry, mismatch
 from sanm_companion.config.mission_file import CONTROLLER_NAMES, load_mission
 from sanm_companion.config.paths import resolve_config
@@ -166,11 +173,11 @@ def options_from_args(args: argparse.Namespace, mission, settle_default: float =
         raise ValueError(f"--thr-mdl-fac must be in [0, 1], got {args.thr_mdl_fac}")
     if args.k_att is not None and not all(0.0 < k <= 100.0 for k in args.k_att):
         raise ValueError(f"--k-att gains must be in (0, 100] 1/s, got {args.k_att}")
-    if args.test_setpoint_delay and not (0 < args.test_setpoint_delay <= 100 and args.lockstep):
-        raise ValueError(f"--test-setpoint-delay must be in [0, 100] and needs --lockstep, "
+    if args.test_setpoint_delay and not (0 < args.test_setpoint_delay <= MAX_TEST_SETPOINT_DELAY and args.lockstep):
+        raise ValueError(f"--test-setpoint-delay must be in [0, {MAX_TEST_SETPOINT_DELAY}] and needs --lockstep, "
                          f"got {args.test_setpoint_delay}{'' if args.lockstep else ' without --lockstep'}")
-    if args.rate_lead_s is not None and not 0.0 <= args.rate_lead_s <= 0.5:
-        raise ValueError(f"--rate-lead-s must be in [0, 0.5] s, got {args.rate_lead_s}")
+    if args.rate_lead_s is not None and not 0.0 <= args.rate_lead_s <= MAX_RATE_LEAD_S:
+        raise ValueError(f"--rate-lead-s must be in [0, {MAX_RATE_LEAD_S:g}] s, got {args.rate_lead_s}")
     if args.air_density_ratio is not None and not 0.5 <= args.air_density_ratio <= 1.25:
         raise ValueError(f"--air-density-ratio must be in [0.5, 1.25] (ArduPilot's range), "
                          f"got {args.air_density_ratio}")

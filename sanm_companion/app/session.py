@@ -55,6 +55,8 @@ PHASE_ORDER = (*tr.MISSION_PHASES, "interrupt_landing")
 
 SIM_PHASE = "sim"          # the phase of every step of a bare trajectory (kind TRAJECTORY)
 MONITORED_PHASES = frozenset((tr.TAKEOFF, tr.TRAJECTORY, tr.LAND, SIM_PHASE))
+MAX_RATE_LEAD_S = 0.5
+"""The largest ``SessionConfig.rate_lead_s``, s (PX4's measured rate-loop lag is 0.08)."""
 """Sub-phases the loss-of-control monitor judges (not ``hold``: on the ground after the
 landing reference ended, rotors at their lower bound are not a loss of control)."""
 
@@ -180,8 +182,8 @@ class SessionConfig:
             raise ValueError(f"output must be one of {sp.OUTPUT_MODES}, got {self.output!r}")
         if self.output == "controls" and self.mixer is None:
             raise ValueError("output 'controls' needs the autopilot's mixer")
-        if not 0.0 <= self.rate_lead_s <= 0.5:
-            raise ValueError(f"rate_lead_s must be in [0, 0.5] s, got {self.rate_lead_s!r}")
+        if not 0.0 <= self.rate_lead_s <= MAX_RATE_LEAD_S:
+            raise ValueError(f"rate_lead_s must be in [0, {MAX_RATE_LEAD_S:g}] s, got {self.rate_lead_s!r}")
 
 
 def bounded_trajectory(traj, duration_s: float):

@@ -94,7 +94,7 @@ PX4_ATTITUDE_P_GAINS = (6.5, 6.5, 2.8)
 PX4_RATE_LOOP_LAG_S = 0.08
 """The lag of PX4's rate loop, s, the ``rates`` lead on PX4 (ours, measured): PX4's logged
 ``vehicle_angular_velocity`` follows its ``vehicle_rates_setpoint`` 80 ms late (the best
-cross-correlation, 0.998) in v1.13.3 and v1.15.4 SITL with the iris gains, in SANM's and the
+cross-correlation, 0.996-0.999) in v1.13.3 and v1.15.4 SITL with the iris gains, in SANM's and the
 geometric law's figure-8 (``bench/rates_delay_margin.py`` prints it). Without the lead SANM's
 body-rate command through v1.13 lost control with 8 ms of setpoint delay added (2 flights of
 2) and, rarely, on a loaded machine without it; with it SANM flew with 24 ms added (docs/px4.md)."""
