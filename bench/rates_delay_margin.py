@@ -35,11 +35,12 @@ def rate_loop_lag_s(ulog_path: str, axis: int = 1, max_lag_s: float = 0.24) -> t
     """PX4's rate-loop lag, s, and the correlation at it: the shift of the logged body rate
     (``vehicle_angular_velocity.xyz[axis]``, rad/s) that best matches the logged rate setpoint
     (``vehicle_rates_setpoint``: roll, pitch, yaw), over the 22-35 s after the first setpoint."""
-    from pyulog import ULog
+    from sanm_companion.logs.ulog import read_ulog
 
-    u = ULog(ulog_path, ["vehicle_rates_setpoint", "vehicle_angular_velocity"])
-    d = {x.name: x.data for x in u.data_list}
-    sp, av = d["vehicle_rates_setpoint"], d["vehicle_angular_velocity"]
+    log = read_ulog(ulog_path)
+    sp, av = log.raw("vehicle_rates_setpoint"), log.raw("vehicle_angular_velocity")
+    if sp is None or av is None:
+        raise ValueError(f"{ulog_path}: no vehicle_rates_setpoint or vehicle_angular_velocity logged")
     ts, tv = sp["timestamp"] * 1e-6, av["timestamp"] * 1e-6
     grid = np.arange(ts[0] + 22.0, min(ts[0] + 35.0, ts[-1], tv[-1]), 0.004)
     a = np.interp(grid, ts, sp[("roll", "pitch", "yaw")[axis]])
